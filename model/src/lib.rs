@@ -1,0 +1,3 @@
+//! The learned parts of mmsim, in burn, generic over the backend.
+
+pub mod checkpoint;

@@ -1,0 +1,3 @@
+//! `mmsim bench`: measurements, printed as Markdown tables or JSON.
+
+pub mod transport;

@@ -1,0 +1,24 @@
+//! What each `mmsim` subcommand does. `main` parses the command line and calls [`run`].
+
+mod runtime;
+
+use std::process::ExitCode;
+
+use anyhow::Result;
+
+use crate::cli::{BenchCommand, Cli, Command};
+
+/// Runs one command line; errors are printed by `main`.
+pub fn run(cli: Cli) -> Result<ExitCode> {
+    match cli.command {
+        Command::Up(args) => runtime::up(args),
+        Command::Ps(args) => runtime::ps(args),
+        Command::Top(args) => runtime::top(args),
+        Command::Stop(args) => runtime::stop(args),
+        Command::Swap(args) => runtime::swap(args),
+        Command::Doctor(args) => crate::doctor::run(args),
+        Command::Service(args) => runtime::service(args),
+        Command::Bench(BenchCommand::Transport(args)) => crate::bench::transport::run(args),
+        Command::Bench(BenchCommand::TransportPeer(args)) => crate::bench::transport::peer(args),
+    }
+}

@@ -1,0 +1,221 @@
+//! `up`, `ps`, `top`, `stop`, `swap` and `service`: the commands of the runtime.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context as _, Result, bail};
+use iceoryx2::prelude::*;
+use shared_types::pipeline::{Pipeline, ServiceKind};
+use shared_types::topic;
+
+use crate::cli::{RunSelect, ServiceArgs, ServiceKindArg, StopArgs, SwapArgs, TopArgs, UpArgs};
+use crate::plan::TopicPlan;
+use crate::run_dir::{self, RunDir, STATE_FILE};
+use crate::service::{self, Context, Ipc, ServiceStats};
+use crate::supervisor::{self, Request, RunState, ServiceState, Supervisor, UpOptions};
+use crate::transport::TensorSubscriber;
+
+fn select_run(run: &Option<PathBuf>) -> Result<RunDir> {
+    Ok(match run {
+        Some(p) => RunDir::open(p)?,
+        None => RunDir::latest(&run_dir::base_dir())?,
+    })
+}
+
+/// The pipeline of `mmsim up`, with the command line's overrides applied.
+pub fn prepare_pipeline(args: &UpArgs) -> Result<Pipeline> {
+    let mut pipeline = crate::pipeline_file::load(&args.pipeline)?;
+    if let Some(n) = args.clips {
+        if n == 0 {
+            bail!("`--clips` must be at least 1");
+        }
+        pipeline.run.clips = Some(n);
+    }
+    if let Some(dir) = &args.report {
+        pipeline.run.report = Some(dir.clone());
+    }
+    if let Some(file) = &args.record {
+        match pipeline.services.iter_mut().find(|s| s.kind == ServiceKind::Recorder) {
+            Some(rec) => {
+                rec.enabled = true;
+                rec.output = Some(file.clone());
+            }
+            None => bail!(
+                "`--record` needs a recorder service in `{}`; add a `[[service]]` with `kind = \"recorder\"` and `inputs = [\"*\"]`",
+                args.pipeline.display()
+            ),
+        }
+    }
+    Ok(pipeline)
+}
+
+pub fn up(args: UpArgs) -> Result<ExitCode> {
+    let pipeline = prepare_pipeline(&args)?;
+    let geometry = crate::geometry::of_pipeline(&pipeline)?;
+    let plan = TopicPlan::derive(&pipeline, geometry.as_ref())?;
+    let run = RunDir::create(&run_dir::base_dir())?;
+    tracing::info!(run = %run.path.display(), "starting {} services", pipeline.enabled().count());
+    let exe = std::env::current_exe().context("cannot find the running `mmsim` executable")?;
+    let live = !args.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let sup = Supervisor::new(run, pipeline, &plan, UpOptions { exe, env: Vec::new(), live })?;
+    let sup_state = run_supervisor(sup)?;
+    let failed: Vec<_> = sup_state
+        .services
+        .iter()
+        .filter(|s| s.state == ServiceState::Failed)
+        .map(|s| s.name.as_str())
+        .collect();
+    eprintln!("{}", supervisor::render_table(&sup_state));
+    if failed.is_empty() {
+        Ok(ExitCode::SUCCESS)
+    } else {
+        eprintln!("error: failed services: {}", failed.join(", "));
+        Ok(ExitCode::FAILURE)
+    }
+}
+
+fn run_supervisor(mut sup: Supervisor) -> Result<RunState> {
+    let state = sup.run(|_| false);
+    // The supervisor's node must be gone before the run's leftovers are removed.
+    let run = sup.finish();
+    tracing::info!(run = %run.path.display(), "run ended");
+    Ok(state?)
+}
+
+pub fn ps(args: RunSelect) -> Result<ExitCode> {
+    let run = select_run(&args.run)?;
+    let state: RunState = run.read_json(STATE_FILE)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&state)?);
+    } else {
+        println!(
+            "run {} ({}, supervisor pid {})",
+            state.run_id,
+            if state.running { "running" } else { "ended" },
+            state.supervisor_pid
+        );
+        println!(
+            "{:<22} {:<15} {:<11} {:>8} {:>8}  LAST EXIT",
+            "SERVICE", "KIND", "STATE", "PID", "RESTARTS"
+        );
+        for s in &state.services {
+            println!(
+                "{:<22} {:<15} {:<11} {:>8} {:>8}  {}",
+                s.instance,
+                s.kind,
+                format!("{:?}", s.state).to_lowercase(),
+                s.pid.map_or("-".into(), |p| p.to_string()),
+                s.restarts,
+                s.last_exit.clone().unwrap_or_default()
+            );
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+pub fn top(args: TopArgs) -> Result<ExitCode> {
+    let run = select_run(&args.run)?;
+    let plan = run.plan()?;
+    let cfg = run.iceoryx_config()?;
+    let node = NodeBuilder::new()
+        .name(&NodeName::new("top").expect("valid"))
+        .config(&cfg)
+        .create::<Ipc>()
+        .map_err(|e| anyhow::anyhow!("cannot join run {}: {e:?}", run.id))?;
+    let spec = plan.get(topic::STATS).context("the run has no stats topic")?;
+    let sub = TensorSubscriber::<u8>::open(&node, spec, None)?;
+    let mut latest = std::collections::BTreeMap::<String, ServiceStats>::new();
+    let mut shown = 0;
+    let mut next = Instant::now() + Duration::from_secs(1);
+    loop {
+        if let Some(r) = sub.receive_timeout(next.saturating_duration_since(Instant::now()))?
+            && let Ok(doc) = serde_json::from_slice::<ServiceStats>(r.payload())
+        {
+            latest.insert(doc.instance.clone(), doc);
+        }
+        if Instant::now() < next {
+            continue;
+        }
+        next += Duration::from_secs(1);
+        println!(
+            "{:<22} {:<24} {:>9} {:>10} {:>12} {:>12}",
+            "TOPIC", "SUBSCRIBER", "RATE Hz", "COUNT", "HOP p50 µs", "HOP p99 µs"
+        );
+        for s in latest.values() {
+            for t in &s.inputs {
+                println!(
+                    "{:<22} {:<24} {:>9.1} {:>10} {:>12.1} {:>12.1}",
+                    t.topic, s.instance, t.rate_hz, t.count, t.hop_p50_us, t.hop_p99_us
+                );
+            }
+        }
+        println!();
+        shown += 1;
+        if args.count.is_some_and(|c| shown >= c) || node.wait(Duration::ZERO).is_err() {
+            return Ok(ExitCode::SUCCESS);
+        }
+        let state: Option<RunState> = run.read_json(STATE_FILE).ok();
+        if state.is_some_and(|s| !s.running) {
+            println!("the run has ended");
+            return Ok(ExitCode::SUCCESS);
+        }
+    }
+}
+
+pub fn stop(args: StopArgs) -> Result<ExitCode> {
+    let run = select_run(&args.run)?;
+    let reply = supervisor::request(&run, &Request::Stop { service: args.service }, Duration::from_secs(10))?;
+    report_reply(reply)
+}
+
+pub fn swap(args: SwapArgs) -> Result<ExitCode> {
+    let run = select_run(&args.run)?;
+    let reply = supervisor::request(
+        &run,
+        &Request::Swap { service: args.service, with: args.with },
+        Duration::from_secs(330),
+    )?;
+    report_reply(reply)
+}
+
+fn report_reply(reply: supervisor::Reply) -> Result<ExitCode> {
+    if reply.ok {
+        println!("{}", reply.message);
+        Ok(ExitCode::SUCCESS)
+    } else {
+        eprintln!("error: {}", reply.message);
+        Ok(ExitCode::FAILURE)
+    }
+}
+
+pub fn service(args: ServiceArgs) -> Result<ExitCode> {
+    let run = RunDir::open(&args.run_dir)?;
+    let instance = args.instance.clone().unwrap_or_else(|| args.name.clone());
+    let ctx = Context::load(run, &args.name, &instance)?;
+    let expected = kind_of(args.kind);
+    if ctx.config.kind != expected {
+        bail!("service `{}` is a {} in the pipeline, not a {}", args.name, ctx.config.kind, expected);
+    }
+    match expected {
+        ServiceKind::PatternSource => service::pattern::run_source(&ctx)?,
+        ServiceKind::Relay => service::pattern::run_relay(&ctx)?,
+        ServiceKind::PatternSink => service::pattern::run_sink(&ctx)?,
+        other => bail!("the {other} service is not built yet"),
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn kind_of(k: ServiceKindArg) -> ServiceKind {
+    match k {
+        ServiceKindArg::Ingest => ServiceKind::Ingest,
+        ServiceKindArg::Encoder => ServiceKind::Encoder,
+        ServiceKindArg::Fusion => ServiceKind::Fusion,
+        ServiceKindArg::Sampler => ServiceKind::Sampler,
+        ServiceKindArg::Scorer => ServiceKind::Scorer,
+        ServiceKindArg::Recorder => ServiceKind::Recorder,
+        ServiceKindArg::PatternSource => ServiceKind::PatternSource,
+        ServiceKindArg::Relay => ServiceKind::Relay,
+        ServiceKindArg::PatternSink => ServiceKind::PatternSink,
+    }
+}

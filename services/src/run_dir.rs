@@ -1,0 +1,148 @@
+//! A run's private directory, and the iceoryx2 configuration that isolates it.
+//!
+//! Every `mmsim up` gets a directory `<base>/<id>` holding the validated pipeline, the topic
+//! plan, the supervisor's state (for `mmsim ps`), its control socket and iceoryx2's management
+//! files. Its shared-memory segments carry the prefix `mm<id>_`, so two runs (or two tests) on
+//! one machine never see each other's services.
+
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use iceoryx2::config::Config;
+use iceoryx2::prelude::*;
+use serde::{Serialize, de::DeserializeOwned};
+use shared_types::pipeline::Pipeline;
+
+use crate::plan::TopicPlan;
+
+pub const PIPELINE_FILE: &str = "pipeline.json";
+pub const PLAN_FILE: &str = "plan.json";
+pub const STATE_FILE: &str = "state.json";
+pub const CONTROL_SOCKET: &str = "control.sock";
+const LATEST: &str = "latest";
+
+#[derive(Debug, thiserror::Error)]
+pub enum RunDirError {
+    #[error("cannot use run directory `{}`", .0.display())]
+    Io(PathBuf, #[source] std::io::Error),
+    #[error("run file `{}` is not valid: {}", .0.display(), .1)]
+    Parse(PathBuf, String),
+    #[error("no run found under `{}`; start one with `mmsim up`", .0.display())]
+    NoRun(PathBuf),
+    #[error("iceoryx2 configuration for `{}`: {}", .0.display(), .1)]
+    Iceoryx(PathBuf, String),
+}
+
+/// Where runs live: `$MMSIM_RUN_BASE`, else `/tmp/mmsim-<uid>`.
+pub fn base_dir() -> PathBuf {
+    std::env::var_os("MMSIM_RUN_BASE")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(format!("/tmp/mmsim-{}", nix::unistd::getuid())))
+}
+
+#[derive(Debug, Clone)]
+pub struct RunDir {
+    pub path: PathBuf,
+    pub id: String,
+}
+
+impl RunDir {
+    /// Creates a fresh run directory under `base` and points `<base>/latest` at it.
+    pub fn create(base: &Path) -> Result<Self, RunDirError> {
+        let io = |e| RunDirError::Io(base.to_path_buf(), e);
+        fs::create_dir_all(base).map_err(io)?;
+        let id = format!("{:08x}", rand::random::<u32>());
+        let path = base.join(&id);
+        fs::create_dir(&path).map_err(io)?;
+        fs::create_dir(path.join("iox2")).map_err(io)?;
+        let link = base.join(LATEST);
+        let _ = fs::remove_file(&link);
+        let _ = std::os::unix::fs::symlink(&id, &link);
+        Ok(Self { path, id })
+    }
+
+    /// Opens an existing run directory.
+    pub fn open(path: &Path) -> Result<Self, RunDirError> {
+        let path = fs::canonicalize(path).map_err(|e| RunDirError::Io(path.to_path_buf(), e))?;
+        let id = path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .ok_or_else(|| RunDirError::Parse(path.clone(), "no run id in the path".into()))?
+            .to_string();
+        Ok(Self { path, id })
+    }
+
+    /// The most recent run under `base`.
+    pub fn latest(base: &Path) -> Result<Self, RunDirError> {
+        let link = base.join(LATEST);
+        if !link.exists() {
+            return Err(RunDirError::NoRun(base.to_path_buf()));
+        }
+        Self::open(&link)
+    }
+
+    /// The iceoryx2 configuration of this run: its own root path and shared-memory prefix.
+    pub fn iceoryx_config(&self) -> Result<Config, RunDirError> {
+        let err = |e: String| RunDirError::Iceoryx(self.path.clone(), e);
+        let mut cfg = Config::default();
+        cfg.global.prefix =
+            FileName::new(self.shm_prefix().as_bytes()).map_err(|e| err(format!("prefix: {e:?}")))?;
+        let mut root = self.path.join("iox2").to_string_lossy().into_owned();
+        root.push('/');
+        cfg.global.set_root_path(
+            &iceoryx2::prelude::Path::new(root.as_bytes()).map_err(|e| err(format!("root path: {e:?}")))?,
+        );
+        Ok(cfg)
+    }
+
+    /// The prefix of every shared-memory file of this run in `/dev/shm`.
+    pub fn shm_prefix(&self) -> String {
+        format!("mm{}_", self.id)
+    }
+
+    pub fn file(&self, name: &str) -> PathBuf {
+        self.path.join(name)
+    }
+
+    pub fn write_json<T: Serialize>(&self, name: &str, value: &T) -> Result<(), RunDirError> {
+        write_json_atomic(&self.file(name), value)
+    }
+
+    pub fn read_json<T: DeserializeOwned>(&self, name: &str) -> Result<T, RunDirError> {
+        let path = self.file(name);
+        let text = fs::read_to_string(&path).map_err(|e| RunDirError::Io(path.clone(), e))?;
+        serde_json::from_str(&text).map_err(|e| RunDirError::Parse(path, e.to_string()))
+    }
+
+    pub fn pipeline(&self) -> Result<Pipeline, RunDirError> {
+        self.read_json(PIPELINE_FILE)
+    }
+
+    pub fn plan(&self) -> Result<TopicPlan, RunDirError> {
+        self.read_json(PLAN_FILE)
+    }
+}
+
+/// Writes `value` as JSON to `path` through a temporary file and a rename, so a reader never
+/// sees half a file.
+pub fn write_json_atomic<T: Serialize>(path: &Path, value: &T) -> Result<(), RunDirError> {
+    let io = |e| RunDirError::Io(path.to_path_buf(), e);
+    let tmp = path.with_extension("tmp");
+    let mut f = fs::File::create(&tmp).map_err(io)?;
+    f.write_all(&serde_json::to_vec_pretty(value).expect("serializable")).map_err(io)?;
+    f.sync_all().map_err(io)?;
+    fs::rename(&tmp, path).map_err(io)
+}
+
+/// Shared-memory files in `/dev/shm` whose names start with `prefix`.
+pub fn shm_files(prefix: &str) -> Vec<PathBuf> {
+    let Ok(entries) = fs::read_dir("/dev/shm") else {
+        return Vec::new();
+    };
+    entries
+        .filter_map(Result::ok)
+        .filter(|e| e.file_name().to_string_lossy().starts_with(prefix))
+        .map(|e| e.path())
+        .collect()
+}

@@ -1,0 +1,400 @@
+//! The service processes. Each file is one service with one `run` loop; `mmsim service <kind>`
+//! only builds its [`Context`] and ports, then calls it.
+//!
+//! A service waits in one iceoryx2 WaitSet on its inputs' listeners, its control listener (the
+//! supervisor's stop event) and a statistics tick; it never spins.
+
+pub mod pattern;
+
+use std::cell::RefCell;
+use std::collections::VecDeque;
+use std::time::{Duration, Instant};
+
+use iceoryx2::node::Node;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::prelude::*;
+use serde::{Deserialize, Serialize};
+use shared_types::pipeline::{Pipeline, ServiceConfig};
+use shared_types::{TensorHeader, topic};
+
+use crate::plan::TopicPlan;
+use crate::run_dir::RunDir;
+use crate::transport::{AnyPublisher, AnySubscriber, Received, TensorPublisher, TransportError};
+use shared_types::Element;
+
+pub type Ipc = ipc::Service;
+
+/// Event id of the supervisor's "stop now" request.
+pub const EVENT_STOP: usize = 1;
+/// How often a service publishes its statistics.
+pub const STATS_INTERVAL: Duration = Duration::from_secs(1);
+/// How long a publisher waits at start for its planned consumers to attach.
+pub const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(60);
+
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+    #[error(transparent)]
+    RunDir(#[from] crate::run_dir::RunDirError),
+    #[error("service `{0}` is not declared in the run's pipeline")]
+    Unknown(String),
+    #[error("topic `{0}` is not in the run's plan")]
+    Unplanned(String),
+    #[error("iceoryx2: {0}")]
+    Iceoryx(String),
+    #[error("{0}")]
+    Failed(String),
+}
+
+/// The iceoryx2 service name of a service instance's control events.
+pub fn control_service_name(instance: &str) -> String {
+    format!("mmsim/control/{instance}")
+}
+
+/// Everything a service process knows about its run.
+pub struct Context {
+    pub config: ServiceConfig,
+    pub pipeline: Pipeline,
+    pub plan: TopicPlan,
+    pub run: RunDir,
+    /// Unique per process: the service name, or `name#n` for a swapped-in replacement.
+    pub instance: String,
+    pub node: Node<Ipc>,
+}
+
+impl Context {
+    pub fn load(run: RunDir, name: &str, instance: &str) -> Result<Self, ServiceError> {
+        let pipeline = run.pipeline()?;
+        let plan = run.plan()?;
+        let config =
+            pipeline.service(name).cloned().ok_or_else(|| ServiceError::Unknown(name.to_string()))?;
+        let cfg = run.iceoryx_config()?;
+        let node_name = NodeName::new(instance).map_err(|e| ServiceError::Iceoryx(format!("{e:?}")))?;
+        let node = NodeBuilder::new()
+            .name(&node_name)
+            .config(&cfg)
+            .create::<Ipc>()
+            .map_err(|e| ServiceError::Iceoryx(format!("cannot create node `{instance}`: {e:?}")))?;
+        Ok(Self { config, pipeline, plan, run, instance: instance.to_string(), node })
+    }
+
+    /// Tells the supervisor this instance is warm and subscribed (a swap waits for it).
+    pub fn mark_ready(&self) -> Result<(), ServiceError> {
+        let path = self.run.file(&format!("ready/{}", self.instance));
+        std::fs::write(&path, b"").map_err(|e| crate::run_dir::RunDirError::Io(path, e))?;
+        Ok(())
+    }
+
+    pub fn spec(&self, topic: &str) -> Result<&crate::plan::TopicSpec, ServiceError> {
+        self.plan.get(topic).ok_or_else(|| ServiceError::Unplanned(topic.to_string()))
+    }
+
+    pub fn stall_timeout(&self) -> Duration {
+        Duration::from_millis(self.pipeline.run.stall_timeout_ms)
+    }
+
+    /// Opens the declared inputs (as planned consumer) and outputs, and the control port.
+    pub fn ports(&self) -> Result<(Inputs, Outputs), ServiceError> {
+        let mut subs = Vec::new();
+        for t in &self.config.inputs {
+            if t == topic::WILDCARD {
+                for spec in self.plan.topics.values().filter(|s| s.name != topic::STATS) {
+                    subs.push(AnySubscriber::open(&self.node, spec, spec.slot_of(&self.config.name))?);
+                }
+            } else {
+                let spec = self.spec(t)?;
+                subs.push(AnySubscriber::open(&self.node, spec, spec.slot_of(&self.config.name))?);
+            }
+        }
+        let mut pubs = Vec::new();
+        for t in &self.config.outputs {
+            pubs.push(AnyPublisher::open(&self.node, self.spec(t)?, self.stall_timeout())?);
+        }
+        let control = self
+            .node
+            .service_builder(
+                &ServiceName::new(&control_service_name(&self.instance))
+                    .map_err(|e| ServiceError::Iceoryx(format!("{e:?}")))?,
+            )
+            .event()
+            .open_or_create()
+            .map_err(|e| ServiceError::Iceoryx(format!("control service: {e:?}")))?;
+        let control = control
+            .listener_builder()
+            .create()
+            .map_err(|e| ServiceError::Iceoryx(format!("control listener: {e:?}")))?;
+        let stats = TensorPublisher::<u8>::open(&self.node, self.spec(topic::STATS)?, self.stall_timeout())?;
+        let inputs = Inputs { subs, control, stats: RefCell::new(Vec::new()) };
+        let outputs = Outputs {
+            pubs,
+            stats,
+            service: self.config.name.clone(),
+            instance: self.instance.clone(),
+            sent: vec![0; self.config.outputs.len()],
+            stage_ns: VecDeque::new(),
+        };
+        Ok((inputs, outputs))
+    }
+}
+
+/// Rolling statistics of one input.
+#[derive(Debug, Default)]
+struct InputStats {
+    topic: String,
+    count: u64,
+    recent: VecDeque<(Instant, u64)>,
+}
+
+const WINDOW: usize = 512;
+
+/// The subscribed topics of a service, with the listeners its WaitSet watches.
+pub struct Inputs {
+    pub subs: Vec<AnySubscriber>,
+    control: Listener<Ipc>,
+    stats: RefCell<Vec<InputStats>>,
+}
+
+impl Inputs {
+    /// Index of the input subscribed to `topic`.
+    pub fn index_of(&self, topic: &str) -> Option<usize> {
+        self.subs.iter().position(|s| s.topic() == topic)
+    }
+
+    /// Records a received sample in the statistics.
+    pub fn note<T: Element>(&self, r: &Received<T>, topic: &str) {
+        let mut stats = self.stats.borrow_mut();
+        let idx = match stats.iter().position(|s| s.topic == topic) {
+            Some(i) => i,
+            None => {
+                stats.push(InputStats { topic: topic.to_string(), ..Default::default() });
+                stats.len() - 1
+            }
+        };
+        let s = &mut stats[idx];
+        s.count += 1;
+        s.recent.push_back((Instant::now(), r.hop_ns()));
+        if s.recent.len() > WINDOW {
+            s.recent.pop_front();
+        }
+    }
+
+    fn report(&self) -> Vec<TopicStats> {
+        self.stats
+            .borrow()
+            .iter()
+            .map(|s| {
+                let mut hops: Vec<u64> = s.recent.iter().map(|(_, h)| *h).collect();
+                hops.sort_unstable();
+                let horizon = Duration::from_secs(5);
+                let now = Instant::now();
+                let recent = s.recent.iter().filter(|(t, _)| now - *t <= horizon).count();
+                TopicStats {
+                    topic: s.topic.clone(),
+                    count: s.count,
+                    rate_hz: recent as f64 / horizon.as_secs_f64(),
+                    hop_p50_us: percentile(&hops, 0.50) as f64 / 1e3,
+                    hop_p99_us: percentile(&hops, 0.99) as f64 / 1e3,
+                }
+            })
+            .collect()
+    }
+}
+
+pub fn percentile(sorted: &[u64], q: f64) -> u64 {
+    if sorted.is_empty() {
+        return 0;
+    }
+    let idx = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted[idx.min(sorted.len() - 1)]
+}
+
+/// Statistics of one input topic, as a service reports them.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TopicStats {
+    pub topic: String,
+    pub count: u64,
+    pub rate_hz: f64,
+    pub hop_p50_us: f64,
+    pub hop_p99_us: f64,
+}
+
+/// One service's statistics document on `control/stats`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ServiceStats {
+    pub service: String,
+    pub instance: String,
+    pub pid: u32,
+    pub inputs: Vec<TopicStats>,
+    pub sent: Vec<(String, u64)>,
+    pub stage_p50_ms: f64,
+    pub stage_p99_ms: f64,
+}
+
+/// The published topics of a service.
+pub struct Outputs {
+    pub pubs: Vec<AnyPublisher>,
+    stats: TensorPublisher<u8>,
+    service: String,
+    instance: String,
+    sent: Vec<u64>,
+    stage_ns: VecDeque<u64>,
+}
+
+impl Outputs {
+    pub fn index_of(&self, topic: &str) -> Option<usize> {
+        self.pubs.iter().position(|p| p.topic() == topic)
+    }
+
+    /// Waits (bounded) until the planned consumers of every output have attached.
+    pub fn handshake(&self) -> Result<(), ServiceError> {
+        for p in &self.pubs {
+            let missing = p.wait_for_consumers(HANDSHAKE_TIMEOUT)?;
+            if !missing.is_empty() {
+                tracing::warn!(
+                    topic = p.topic(),
+                    ?missing,
+                    "planned consumers did not attach in time; sending anyway"
+                );
+            }
+        }
+        Ok(())
+    }
+
+    /// Counts a message sent on output `i` for the statistics.
+    pub fn note_sent(&mut self, i: usize) {
+        if let Some(n) = self.sent.get_mut(i) {
+            *n += 1;
+        }
+    }
+
+    /// Records how long the service worked on one message.
+    pub fn note_stage(&mut self, ns: u64) {
+        self.stage_ns.push_back(ns);
+        if self.stage_ns.len() > WINDOW {
+            self.stage_ns.pop_front();
+        }
+    }
+
+    fn publish_stats(&mut self, inputs: &Inputs) -> Result<(), ServiceError> {
+        let mut stage: Vec<u64> = self.stage_ns.iter().copied().collect();
+        stage.sort_unstable();
+        let doc = ServiceStats {
+            service: self.service.clone(),
+            instance: self.instance.clone(),
+            pid: std::process::id(),
+            inputs: inputs.report(),
+            sent: self.pubs.iter().zip(&self.sent).map(|(p, n)| (p.topic().to_string(), *n)).collect(),
+            stage_p50_ms: percentile(&stage, 0.5) as f64 / 1e6,
+            stage_p99_ms: percentile(&stage, 0.99) as f64 / 1e6,
+        };
+        let bytes = serde_json::to_vec(&doc).expect("serializable");
+        let header = TensorHeader::new(0, shared_types::DType::U8, &[bytes.len()]);
+        self.stats.publish(header, &bytes)?;
+        Ok(())
+    }
+}
+
+/// What the loop does after a handler returns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Flow {
+    Continue,
+    Stop,
+}
+
+/// A service's reactions to what its WaitSet reports.
+pub trait Handler {
+    /// Samples may be waiting on input `i`.
+    fn on_input(&mut self, inputs: &Inputs, outputs: &mut Outputs, i: usize) -> Result<Flow, ServiceError>;
+
+    /// The timeout returned by [`Handler::next_timeout`] passed.
+    fn on_timeout(&mut self, _inputs: &Inputs, _outputs: &mut Outputs) -> Result<Flow, ServiceError> {
+        Ok(Flow::Continue)
+    }
+
+    /// Time left until the handler's next deadline (zero once it has passed); `None` = none.
+    fn next_timeout(&self) -> Option<Duration> {
+        None
+    }
+
+    /// The service is asked to stop; a last chance to flush.
+    fn on_stop(&mut self, _inputs: &Inputs, _outputs: &mut Outputs) -> Result<(), ServiceError> {
+        Ok(())
+    }
+}
+
+/// Runs `handler` until it stops, the supervisor sends stop, or SIGINT/SIGTERM arrive.
+pub fn serve(inputs: &Inputs, outputs: &mut Outputs, handler: &mut impl Handler) -> Result<(), ServiceError> {
+    let iox = |e: &dyn std::fmt::Debug| ServiceError::Iceoryx(format!("waitset: {e:?}"));
+    let waitset = WaitSetBuilder::new().create::<Ipc>().map_err(|e| iox(&e))?;
+    let mut guards = Vec::new();
+    for s in &inputs.subs {
+        guards.push(waitset.attach_notification(s.listener()).map_err(|e| iox(&e))?);
+    }
+    let stop_guard = waitset.attach_notification(&inputs.control).map_err(|e| iox(&e))?;
+    let tick = waitset.attach_interval(STATS_INTERVAL).map_err(|e| iox(&e))?;
+    // Samples may have arrived before the WaitSet existed.
+    for i in 0..inputs.subs.len() {
+        if handler.on_input(inputs, outputs, i)? == Flow::Stop {
+            handler.on_stop(inputs, outputs)?;
+            return Ok(());
+        }
+    }
+    loop {
+        let timeout = handler.next_timeout().unwrap_or(Duration::MAX);
+        let mut fired = vec![false; guards.len()];
+        let (mut stop, mut ticked) = (false, false);
+        let result = waitset
+            .wait_and_process_once_with_timeout(
+                |id| {
+                    if id.has_event_from(&stop_guard) {
+                        let _ = inputs.control.try_wait(|ev| stop |= ev.id.as_value() == EVENT_STOP);
+                    } else if id.has_event_from(&tick) {
+                        ticked = true;
+                    } else if let Some(i) = guards.iter().position(|g| id.has_event_from(g)) {
+                        fired[i] = true;
+                    }
+                    CallbackProgression::Continue
+                },
+                timeout,
+            )
+            .map_err(|e| iox(&e))?;
+        if matches!(
+            result,
+            iceoryx2::waitset::WaitSetRunResult::TerminationRequest
+                | iceoryx2::waitset::WaitSetRunResult::Interrupt
+        ) {
+            stop = true;
+        }
+        if stop {
+            // Finish what is already queued, so a service replaced make-before-break drops
+            // nothing that reached it, then stop.
+            for i in 0..inputs.subs.len() {
+                handler.on_input(inputs, outputs, i)?;
+            }
+            handler.on_stop(inputs, outputs)?;
+            return Ok(());
+        }
+        let mut any = false;
+        for (i, f) in fired.iter().enumerate() {
+            if *f {
+                any = true;
+                inputs.subs[i].drain_events()?;
+                if handler.on_input(inputs, outputs, i)? == Flow::Stop {
+                    handler.on_stop(inputs, outputs)?;
+                    return Ok(());
+                }
+            }
+        }
+        if ticked {
+            outputs.publish_stats(inputs)?;
+        }
+        let expired = handler.next_timeout().is_some_and(|t| t.is_zero());
+        if (expired || (!any && !ticked && handler.next_timeout().is_some()))
+            && handler.on_timeout(inputs, outputs)? == Flow::Stop
+        {
+            handler.on_stop(inputs, outputs)?;
+            return Ok(());
+        }
+    }
+}

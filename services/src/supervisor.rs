@@ -1,0 +1,787 @@
+//! `mmsim up`: starts every declared service as its own process and watches over them.
+//!
+//! The supervisor reaps its children, restarts them by their policy (with exponential backoff
+//! and a maximum), removes the iceoryx2 resources of dead nodes before a restart, swaps a service
+//! make-before-break on request, and on Ctrl-C stops everything with a bounded ladder: stop event,
+//! then SIGTERM, then SIGKILL, each rung waiting at most `[run].stop_timeout_ms`. Children run in
+//! their own process group, so a Ctrl-C in the terminal reaches only the supervisor.
+
+use std::collections::BTreeMap;
+use std::fs;
+use std::io::{BufRead, BufReader, Write};
+use std::os::unix::net::{UnixListener, UnixStream};
+use std::os::unix::process::{CommandExt, ExitStatusExt};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+use iceoryx2::node::{Node, NodeState, NodeView};
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::prelude::*;
+use nix::sys::signal::{Signal, kill};
+use nix::unistd::Pid;
+use serde::{Deserialize, Serialize};
+use shared_types::pipeline::{Pipeline, RestartPolicy, ServiceConfig};
+use shared_types::topic;
+
+use crate::plan::TopicPlan;
+use crate::run_dir::{self, CONTROL_SOCKET, PIPELINE_FILE, PLAN_FILE, RunDir, STATE_FILE};
+use crate::service::{EVENT_STOP, Ipc, ServiceStats, control_service_name};
+use crate::transport::TensorSubscriber;
+
+/// How often the supervisor looks at its children.
+const TICK: Duration = Duration::from_millis(25);
+/// The longest pause between two restarts of one service.
+const MAX_BACKOFF: Duration = Duration::from_secs(30);
+/// How long a swapped-in service may take to become ready.
+const SWAP_TIMEOUT: Duration = Duration::from_secs(300);
+
+/// Lifecycle of one service.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ServiceState {
+    Running,
+    /// Exited; waiting out its backoff before a restart.
+    Restarting,
+    /// Exited successfully and is not restarted.
+    Exited,
+    /// Exited with an error and is not restarted (policy `never` or restarts exhausted).
+    Failed,
+    /// Stopped by `mmsim stop` or the stop ladder.
+    Stopped,
+    /// Disabled in `pipeline.toml`.
+    Disabled,
+}
+
+/// One row of `mmsim ps`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ServiceStatus {
+    pub name: String,
+    pub kind: String,
+    pub instance: String,
+    pub state: ServiceState,
+    pub pid: Option<u32>,
+    pub restarts: u32,
+    /// How the last process of this service ended, e.g. `exit 0` or `signal SIGKILL`.
+    pub last_exit: Option<String>,
+    /// Instance names this service has had, oldest first (swaps add one each).
+    pub history: Vec<String>,
+}
+
+/// The state file `mmsim ps` reads.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RunState {
+    pub run_id: String,
+    pub supervisor_pid: u32,
+    pub running: bool,
+    pub services: Vec<ServiceStatus>,
+    /// Cleanups of dead nodes' resources, in order.
+    pub cleanups: Vec<String>,
+    /// Latest statistics document of each service instance.
+    pub stats: BTreeMap<String, ServiceStats>,
+}
+
+/// A request on the control socket.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(tag = "cmd", rename_all = "kebab-case")]
+pub enum Request {
+    Swap { service: String, with: String },
+    Stop { service: String },
+}
+
+/// The answer to a [`Request`].
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Reply {
+    pub ok: bool,
+    pub message: String,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum SupervisorError {
+    #[error(transparent)]
+    RunDir(#[from] run_dir::RunDirError),
+    #[error("cannot start service `{service}` from `{}`", .binary.display())]
+    Spawn {
+        service: String,
+        binary: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("iceoryx2: {0}")]
+    Iceoryx(String),
+    #[error("control socket `{}`", .0.display())]
+    Socket(PathBuf, #[source] std::io::Error),
+    #[error(transparent)]
+    Transport(#[from] crate::transport::TransportError),
+}
+
+struct Instance {
+    name: String,
+    child: Child,
+    notifier: Option<Notifier<Ipc>>,
+}
+
+struct Slot {
+    config: ServiceConfig,
+    status: ServiceStatus,
+    current: Option<Instance>,
+    restart_at: Option<Instant>,
+    generation: u32,
+}
+
+struct PendingSwap {
+    service: String,
+    replacement: Instance,
+    config: ServiceConfig,
+    started: Instant,
+    client: UnixStream,
+}
+
+/// Options of one supervised run.
+pub struct UpOptions {
+    /// The executable started for services that do not name their own `binary`.
+    pub exe: PathBuf,
+    /// Extra environment for every child.
+    pub env: Vec<(String, String)>,
+    /// Print the live view to stderr.
+    pub live: bool,
+}
+
+pub struct Supervisor {
+    run: RunDir,
+    pipeline: Pipeline,
+    options: UpOptions,
+    node: Node<Ipc>,
+    slots: Vec<Slot>,
+    stats: TensorSubscriber<u8>,
+    latest_stats: BTreeMap<String, ServiceStats>,
+    socket: UnixListener,
+    swaps: Vec<PendingSwap>,
+    cleanups: Vec<String>,
+    last_live: Instant,
+}
+
+impl Supervisor {
+    /// Prepares the run directory (pipeline, plan) and the supervisor's own ports.
+    pub fn new(
+        run: RunDir,
+        pipeline: Pipeline,
+        plan: &TopicPlan,
+        options: UpOptions,
+    ) -> Result<Self, SupervisorError> {
+        run.write_json(PIPELINE_FILE, &pipeline)?;
+        run.write_json(PLAN_FILE, plan)?;
+        let cfg = run.iceoryx_config()?;
+        let node = NodeBuilder::new()
+            .name(&NodeName::new("supervisor").expect("valid name"))
+            .config(&cfg)
+            .create::<Ipc>()
+            .map_err(|e| SupervisorError::Iceoryx(format!("cannot create the supervisor's node: {e:?}")))?;
+        let stats_spec = plan.get(topic::STATS).expect("the plan always has a stats topic");
+        let stats = TensorSubscriber::<u8>::open(&node, stats_spec, None)?;
+        let socket_path = run.file(CONTROL_SOCKET);
+        let socket =
+            UnixListener::bind(&socket_path).map_err(|e| SupervisorError::Socket(socket_path.clone(), e))?;
+        socket.set_nonblocking(true).map_err(|e| SupervisorError::Socket(socket_path, e))?;
+        fs::create_dir_all(run.file("logs")).map_err(|e| run_dir::RunDirError::Io(run.file("logs"), e))?;
+        fs::create_dir_all(run.file("ready")).map_err(|e| run_dir::RunDirError::Io(run.file("ready"), e))?;
+        let slots = pipeline
+            .services
+            .iter()
+            .map(|s| Slot {
+                config: s.clone(),
+                status: ServiceStatus {
+                    name: s.name.clone(),
+                    kind: s.kind.name().to_string(),
+                    instance: s.name.clone(),
+                    state: if s.enabled { ServiceState::Exited } else { ServiceState::Disabled },
+                    pid: None,
+                    restarts: 0,
+                    last_exit: None,
+                    history: Vec::new(),
+                },
+                current: None,
+                restart_at: None,
+                generation: 0,
+            })
+            .collect();
+        Ok(Self {
+            run,
+            pipeline,
+            options,
+            node,
+            slots,
+            stats,
+            latest_stats: BTreeMap::new(),
+            socket,
+            swaps: Vec::new(),
+            cleanups: Vec::new(),
+            last_live: Instant::now(),
+        })
+    }
+
+    fn spawn(&self, config: &ServiceConfig, instance: &str) -> Result<Instance, SupervisorError> {
+        let binary = config.binary.clone().unwrap_or_else(|| self.options.exe.clone());
+        let log_path = self.run.file(&format!("logs/{instance}.log"));
+        let log = fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&log_path)
+            .map_err(|e| run_dir::RunDirError::Io(log_path.clone(), e))?;
+        let log_err = log.try_clone().map_err(|e| run_dir::RunDirError::Io(log_path, e))?;
+        let mut cmd = Command::new(&binary);
+        cmd.arg("service")
+            .arg(config.kind.name())
+            .arg("--run-dir")
+            .arg(&self.run.path)
+            .arg("--name")
+            .arg(&config.name)
+            .arg("--instance")
+            .arg(instance)
+            .stdin(Stdio::null())
+            .stdout(log)
+            .stderr(log_err)
+            .process_group(0);
+        for (k, v) in &self.options.env {
+            cmd.env(k, v);
+        }
+        let child = cmd.spawn().map_err(|source| SupervisorError::Spawn {
+            service: config.name.clone(),
+            binary,
+            source,
+        })?;
+        tracing::info!(service = %config.name, %instance, pid = child.id(), "started");
+        let notifier = self.control_notifier(instance);
+        Ok(Instance { name: instance.to_string(), child, notifier })
+    }
+
+    fn control_notifier(&self, instance: &str) -> Option<Notifier<Ipc>> {
+        let name = ServiceName::new(&control_service_name(instance)).ok()?;
+        let service = self.node.service_builder(&name).event().open_or_create().ok()?;
+        service.notifier_builder().create().ok()
+    }
+
+    fn start(&mut self, idx: usize) -> Result<(), SupervisorError> {
+        let slot = &self.slots[idx];
+        let instance = if slot.generation == 0 {
+            slot.config.name.clone()
+        } else {
+            format!("{}@{}", slot.config.name, slot.generation)
+        };
+        let inst = self.spawn(&slot.config, &instance)?;
+        let slot = &mut self.slots[idx];
+        slot.status.pid = Some(inst.child.id());
+        slot.status.instance = instance.clone();
+        slot.status.state = ServiceState::Running;
+        slot.status.history.push(instance);
+        slot.current = Some(inst);
+        slot.restart_at = None;
+        Ok(())
+    }
+
+    /// Runs until every service has ended or `stop` returns true (Ctrl-C, `--clips`), then stops
+    /// everything. Returns the final state.
+    pub fn run(&mut self, mut stop: impl FnMut(&RunState) -> bool) -> Result<RunState, SupervisorError> {
+        for i in 0..self.slots.len() {
+            if self.slots[i].config.enabled {
+                self.start(i)?;
+            }
+        }
+        self.write_state(true)?;
+        loop {
+            let interrupted = self.node.wait(TICK).is_err();
+            self.reap()?;
+            self.restart_due()?;
+            self.serve_control()?;
+            self.progress_swaps()?;
+            self.drain_stats()?;
+            let state = self.state(true);
+            self.write_state(true)?;
+            if self.options.live && self.last_live.elapsed() >= Duration::from_secs(1) {
+                print_live(&state);
+                self.last_live = Instant::now();
+            }
+            let all_done = self.slots.iter().all(|s| s.current.is_none() && s.restart_at.is_none())
+                && self.swaps.is_empty();
+            if interrupted || all_done || stop(&state) {
+                if interrupted {
+                    tracing::info!("stop requested; stopping every service");
+                }
+                break;
+            }
+        }
+        self.shutdown()?;
+        let state = self.state(false);
+        self.write_state(false)?;
+        Ok(state)
+    }
+
+    fn reap(&mut self) -> Result<(), SupervisorError> {
+        let mut died = false;
+        for slot in &mut self.slots {
+            let Some(inst) = &mut slot.current else { continue };
+            let Ok(Some(status)) = inst.child.try_wait() else { continue };
+            died = true;
+            let how = describe_exit(status);
+            tracing::info!(service = %slot.config.name, instance = %inst.name, %how, "exited");
+            slot.status.last_exit = Some(how);
+            slot.status.pid = None;
+            slot.current = None;
+            let _ = fs::remove_file(self.run.file(&format!("ready/{}", slot.status.instance)));
+            if slot.status.state == ServiceState::Stopped {
+                continue;
+            }
+            let failed = !status.success();
+            let wants_restart = match slot.config.restart {
+                RestartPolicy::Never => false,
+                RestartPolicy::OnFailure => failed,
+                RestartPolicy::Always => true,
+            };
+            if wants_restart && slot.status.restarts < slot.config.max_restarts {
+                let backoff = Duration::from_millis(slot.config.backoff_ms)
+                    .saturating_mul(1 << slot.status.restarts.min(16))
+                    .min(MAX_BACKOFF);
+                slot.restart_at = Some(Instant::now() + backoff);
+                slot.status.state = ServiceState::Restarting;
+            } else {
+                if wants_restart {
+                    tracing::error!(service = %slot.config.name, restarts = slot.status.restarts, "gave up after the maximum number of restarts");
+                }
+                slot.status.state = if failed { ServiceState::Failed } else { ServiceState::Exited };
+                if failed {
+                    print_log_tail(
+                        &self.run.file(&format!("logs/{}.log", slot.status.instance)),
+                        &slot.config.name,
+                    );
+                }
+            }
+        }
+        if died {
+            self.cleanup_dead_nodes();
+        }
+        Ok(())
+    }
+
+    /// Removes the shared-memory resources of every dead node of this run.
+    fn cleanup_dead_nodes(&mut self) {
+        let cfg = self.node.config().clone();
+        let mut removed = Vec::new();
+        let _ = Node::<Ipc>::list(&cfg, |state| {
+            if let NodeState::Dead(view) = state {
+                let name =
+                    view.details().as_ref().map(|d| d.name().to_string()).unwrap_or_else(|| "?".into());
+                match view.try_remove_stale_resources() {
+                    Ok(()) => removed.push(name),
+                    Err(e) => tracing::warn!(node = %name, "stale resources not removed: {e:?}"),
+                }
+            }
+            CallbackProgression::Continue
+        });
+        for name in removed {
+            tracing::info!(node = %name, "removed the stale resources of a dead node");
+            self.cleanups.push(name);
+        }
+    }
+
+    fn restart_due(&mut self) -> Result<(), SupervisorError> {
+        let now = Instant::now();
+        for i in 0..self.slots.len() {
+            if self.slots[i].restart_at.is_some_and(|t| t <= now) {
+                // Resources of the previous process must be gone before the new one opens its ports.
+                self.cleanup_dead_nodes();
+                self.slots[i].status.restarts += 1;
+                self.slots[i].generation += 1;
+                self.start(i)?;
+            }
+        }
+        Ok(())
+    }
+
+    fn serve_control(&mut self) -> Result<(), SupervisorError> {
+        loop {
+            let stream = match self.socket.accept() {
+                Ok((s, _)) => s,
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => return Ok(()),
+                Err(e) => return Err(SupervisorError::Socket(self.run.file(CONTROL_SOCKET), e)),
+            };
+            let _ = stream.set_nonblocking(false);
+            let _ = stream.set_read_timeout(Some(Duration::from_secs(5)));
+            let mut line = String::new();
+            if BufReader::new(&stream).read_line(&mut line).is_err() {
+                continue;
+            }
+            match serde_json::from_str::<Request>(&line) {
+                Ok(Request::Stop { service }) => {
+                    let reply = self.stop_service(&service);
+                    send_reply(stream, &reply);
+                }
+                Ok(Request::Swap { service, with }) => {
+                    if let Err(reply) =
+                        self.begin_swap(&service, &with, stream.try_clone().expect("clone socket"))
+                    {
+                        send_reply(stream, &reply);
+                    }
+                }
+                Err(e) => send_reply(stream, &Reply { ok: false, message: format!("bad request: {e}") }),
+            }
+        }
+    }
+
+    fn stop_service(&mut self, service: &str) -> Reply {
+        let Some(slot) = self.slots.iter_mut().find(|s| s.config.name == service) else {
+            return Reply { ok: false, message: format!("no service `{service}` in this run") };
+        };
+        slot.status.state = ServiceState::Stopped;
+        slot.restart_at = None;
+        match &slot.current {
+            Some(inst) => {
+                notify_stop(inst);
+                Reply { ok: true, message: format!("stopping `{service}` ({})", inst.name) }
+            }
+            None => Reply { ok: true, message: format!("`{service}` is not running") },
+        }
+    }
+
+    fn begin_swap(&mut self, service: &str, with: &str, client: UnixStream) -> Result<(), Reply> {
+        let fail = |message: String| Reply { ok: false, message };
+        let idx = self
+            .slots
+            .iter()
+            .position(|s| s.config.name == service)
+            .ok_or_else(|| fail(format!("no service `{service}` in this run")))?;
+        if self.slots[idx].current.is_none() {
+            return Err(fail(format!("`{service}` is not running; nothing to swap")));
+        }
+        if self.swaps.iter().any(|s| s.service == service) {
+            return Err(fail(format!("a swap of `{service}` is already under way")));
+        }
+        let config = apply_overrides(&self.slots[idx].config, with).map_err(fail)?;
+        // The replacement reads its configuration from the run's pipeline file.
+        let mut pipeline = self.pipeline.clone();
+        if let Some(s) = pipeline.services.iter_mut().find(|s| s.name == service) {
+            *s = config.clone();
+        }
+        self.run.write_json(PIPELINE_FILE, &pipeline).map_err(|e| fail(e.to_string()))?;
+        self.pipeline = pipeline;
+        self.slots[idx].generation += 1;
+        let instance = format!("{service}@{}", self.slots[idx].generation);
+        let replacement = self.spawn(&config, &instance).map_err(|e| fail(format!("{e:#}")))?;
+        tracing::info!(%service, %instance, "swap: replacement started, waiting for it to warm up");
+        self.swaps.push(PendingSwap {
+            service: service.to_string(),
+            replacement,
+            config,
+            started: Instant::now(),
+            client,
+        });
+        Ok(())
+    }
+
+    fn progress_swaps(&mut self) -> Result<(), SupervisorError> {
+        let mut i = 0;
+        while i < self.swaps.len() {
+            let swap = &mut self.swaps[i];
+            let ready = self.run.file(&format!("ready/{}", swap.replacement.name)).exists();
+            let exited = swap.replacement.child.try_wait().ok().flatten();
+            if let Some(status) = exited {
+                let swap = self.swaps.remove(i);
+                send_reply(
+                    swap.client,
+                    &Reply {
+                        ok: false,
+                        message: format!(
+                            "the replacement `{}` exited before it was ready ({}); `{}` keeps running",
+                            swap.replacement.name,
+                            describe_exit(status),
+                            swap.service
+                        ),
+                    },
+                );
+                self.cleanup_dead_nodes();
+                continue;
+            }
+            if !ready && swap.started.elapsed() < SWAP_TIMEOUT {
+                i += 1;
+                continue;
+            }
+            let swap = self.swaps.remove(i);
+            if !ready {
+                let mut r = swap.replacement;
+                let _ = r.child.kill();
+                let _ = r.child.wait();
+                send_reply(
+                    swap.client,
+                    &Reply {
+                        ok: false,
+                        message: format!(
+                            "the replacement did not become ready within {SWAP_TIMEOUT:?}; `{}` keeps running",
+                            swap.service
+                        ),
+                    },
+                );
+                continue;
+            }
+            // Make-before-break: the replacement is subscribed and warm; now the old one stops
+            // after the clips it already holds.
+            let slot = self.slots.iter_mut().find(|s| s.config.name == swap.service).expect("slot");
+            let old = slot.current.take();
+            slot.config = swap.config;
+            slot.status.instance = swap.replacement.name.clone();
+            slot.status.pid = Some(swap.replacement.child.id());
+            slot.status.history.push(swap.replacement.name.clone());
+            slot.status.state = ServiceState::Running;
+            let message = format!(
+                "`{}` now runs as `{}`; `{}` is stopping after its current clip",
+                swap.service,
+                swap.replacement.name,
+                old.as_ref().map_or("?", |o| o.name.as_str())
+            );
+            slot.current = Some(swap.replacement);
+            if let Some(old) = old {
+                notify_stop(&old);
+                self.retire(old);
+            }
+            tracing::info!("{message}");
+            send_reply(swap.client, &Reply { ok: true, message });
+        }
+        Ok(())
+    }
+
+    /// Waits (bounded by the ladder) for a replaced instance to exit, in the background of the
+    /// supervisor loop: a thread owns it from here on.
+    fn retire(&mut self, mut old: Instance) {
+        let timeout = Duration::from_millis(self.pipeline.run.stop_timeout_ms);
+        std::thread::spawn(move || {
+            let deadline = Instant::now() + timeout;
+            while Instant::now() < deadline {
+                if let Ok(Some(_)) = old.child.try_wait() {
+                    return;
+                }
+                std::thread::sleep(TICK);
+            }
+            let _ = kill(Pid::from_raw(old.child.id() as i32), Signal::SIGTERM);
+            let deadline = Instant::now() + timeout;
+            while Instant::now() < deadline {
+                if let Ok(Some(_)) = old.child.try_wait() {
+                    return;
+                }
+                std::thread::sleep(TICK);
+            }
+            let _ = old.child.kill();
+            let _ = old.child.wait();
+        });
+    }
+
+    fn drain_stats(&mut self) -> Result<(), SupervisorError> {
+        self.stats.drain_events()?;
+        while let Some(r) = self.stats.receive()? {
+            if let Ok(doc) = serde_json::from_slice::<ServiceStats>(r.payload()) {
+                self.latest_stats.insert(doc.instance.clone(), doc);
+            }
+        }
+        Ok(())
+    }
+
+    /// The stop ladder: stop event, SIGTERM, SIGKILL; then every resource of the run is removed.
+    fn shutdown(&mut self) -> Result<(), SupervisorError> {
+        let rung = Duration::from_millis(self.pipeline.run.stop_timeout_ms);
+        for swap in self.swaps.drain(..) {
+            let mut r = swap.replacement;
+            let _ = r.child.kill();
+            let _ = r.child.wait();
+            send_reply(swap.client, &Reply { ok: false, message: "the run is stopping".into() });
+        }
+        for slot in &mut self.slots {
+            if slot.current.is_some() {
+                slot.status.state = ServiceState::Stopped;
+            }
+            slot.restart_at = None;
+        }
+        let live = |slots: &mut Vec<Slot>| -> usize {
+            let mut n = 0;
+            for slot in slots.iter_mut() {
+                if let Some(inst) = &mut slot.current {
+                    match inst.child.try_wait() {
+                        Ok(Some(status)) => {
+                            slot.status.last_exit = Some(describe_exit(status));
+                            slot.status.pid = None;
+                            slot.current = None;
+                        }
+                        _ => n += 1,
+                    }
+                }
+            }
+            n
+        };
+        for step in 0..3 {
+            if live(&mut self.slots) == 0 {
+                break;
+            }
+            for slot in &self.slots {
+                if let Some(inst) = &slot.current {
+                    match step {
+                        0 => notify_stop(inst),
+                        1 => {
+                            tracing::warn!(service = %slot.config.name, "did not stop on the stop event; sending SIGTERM");
+                            let _ = kill(Pid::from_raw(inst.child.id() as i32), Signal::SIGTERM);
+                        }
+                        _ => {
+                            tracing::warn!(service = %slot.config.name, "did not stop on SIGTERM; sending SIGKILL");
+                            let _ = kill(Pid::from_raw(inst.child.id() as i32), Signal::SIGKILL);
+                        }
+                    }
+                }
+            }
+            let deadline = Instant::now() + rung;
+            while Instant::now() < deadline && live(&mut self.slots) > 0 {
+                std::thread::sleep(TICK);
+            }
+        }
+        self.cleanup_dead_nodes();
+        Ok(())
+    }
+
+    fn state(&self, running: bool) -> RunState {
+        RunState {
+            run_id: self.run.id.clone(),
+            supervisor_pid: std::process::id(),
+            running,
+            services: self.slots.iter().map(|s| s.status.clone()).collect(),
+            cleanups: self.cleanups.clone(),
+            stats: self.latest_stats.clone(),
+        }
+    }
+
+    fn write_state(&self, running: bool) -> Result<(), SupervisorError> {
+        self.run.write_json(STATE_FILE, &self.state(running))?;
+        Ok(())
+    }
+
+    /// Removes what is left of the run in shared memory and iceoryx2's management directory.
+    /// Called after the supervisor's own node is gone.
+    pub fn finish(self) -> RunDir {
+        let run = self.run.clone();
+        drop(self);
+        for f in run_dir::shm_files(&run.shm_prefix()) {
+            let _ = fs::remove_file(f);
+        }
+        let _ = fs::remove_dir_all(run.file("iox2"));
+        let _ = fs::remove_file(run.file(CONTROL_SOCKET));
+        run
+    }
+}
+
+fn notify_stop(inst: &Instance) {
+    if let Some(n) = &inst.notifier {
+        let _ = n.notify_with_custom_event_id(EventId::new(EVENT_STOP));
+    }
+}
+
+fn send_reply(mut stream: UnixStream, reply: &Reply) {
+    let mut line = serde_json::to_string(reply).expect("serializable");
+    line.push('\n');
+    let _ = stream.write_all(line.as_bytes());
+}
+
+/// `exit 0`, `exit 3`, `signal SIGKILL`.
+pub fn describe_exit(status: ExitStatus) -> String {
+    match (status.code(), status.signal()) {
+        (Some(c), _) => format!("exit {c}"),
+        (None, Some(s)) => Signal::try_from(s).map_or(format!("signal {s}"), |s| format!("signal {s:?}")),
+        _ => "unknown".into(),
+    }
+}
+
+fn print_log_tail(path: &Path, service: &str) {
+    if let Ok(text) = fs::read_to_string(path) {
+        let lines: Vec<_> = text.lines().collect();
+        let tail = &lines[lines.len().saturating_sub(12)..];
+        tracing::error!(%service, log = %path.display(), "failed; last lines of its log:\n{}", tail.join("\n"));
+    }
+}
+
+/// Applies `key = value` overrides (TOML, `;`-separated or newline-separated) to a service.
+pub fn apply_overrides(config: &ServiceConfig, with: &str) -> Result<ServiceConfig, String> {
+    let text = with.replace(';', "\n");
+    let table: toml::Table = toml::from_str(&text)
+        .map_err(|e| format!("`--with` is not TOML `key = value` pairs: {}", e.message()))?;
+    let mut c = config.clone();
+    for (k, v) in table {
+        let s = || v.as_str().map(str::to_string).ok_or_else(|| format!("`{k}` expects a string"));
+        match k.as_str() {
+            "checkpoint" => c.checkpoint = Some(PathBuf::from(s()?)),
+            "binary" => c.binary = Some(PathBuf::from(s()?)),
+            "device" => c.device = s()?,
+            "steps" => {
+                c.steps =
+                    v.as_integer().filter(|n| (1..=1000).contains(n)).ok_or("`steps` expects 1 to 1000")?
+                        as u32
+            }
+            "sampler" => {
+                c.sampler = shared_types::pipeline::SamplerKind::from_name(&s()?)
+                    .ok_or("`sampler` expects ddpm, ddim or dpm++2m")?
+            }
+            other => {
+                return Err(format!(
+                    "`{other}` cannot be changed by a swap; expected checkpoint, binary, device, steps or sampler"
+                ));
+            }
+        }
+    }
+    Ok(c)
+}
+
+/// Sends `request` to the supervisor of `run` and waits for its reply.
+pub fn request(run: &RunDir, request: &Request, timeout: Duration) -> Result<Reply, SupervisorError> {
+    let path = run.file(CONTROL_SOCKET);
+    let err = |e| SupervisorError::Socket(path.clone(), e);
+    let mut stream = UnixStream::connect(&path).map_err(err)?;
+    stream.set_read_timeout(Some(timeout)).map_err(err)?;
+    let mut line = serde_json::to_string(request).expect("serializable");
+    line.push('\n');
+    stream.write_all(line.as_bytes()).map_err(err)?;
+    let mut answer = String::new();
+    BufReader::new(stream).read_line(&mut answer).map_err(err)?;
+    serde_json::from_str(&answer).map_err(|e| err(std::io::Error::new(std::io::ErrorKind::InvalidData, e)))
+}
+
+/// The live view `mmsim up` prints once a second.
+pub fn print_live(state: &RunState) {
+    let mut out = String::new();
+    out.push_str("\x1b[2J\x1b[H");
+    out.push_str(&render_table(state));
+    eprint!("{out}");
+}
+
+/// Services, then per-topic rates and hop latencies, as text.
+pub fn render_table(state: &RunState) -> String {
+    let mut out = format!("mmsim run {}\n\n", state.run_id);
+    out.push_str(&format!(
+        "{:<22} {:<15} {:<11} {:>8} {:>8}  {}\n",
+        "SERVICE", "KIND", "STATE", "PID", "RESTARTS", "LAST EXIT"
+    ));
+    for s in &state.services {
+        out.push_str(&format!(
+            "{:<22} {:<15} {:<11} {:>8} {:>8}  {}\n",
+            s.instance,
+            s.kind,
+            format!("{:?}", s.state).to_lowercase(),
+            s.pid.map_or("-".into(), |p| p.to_string()),
+            s.restarts,
+            s.last_exit.clone().unwrap_or_default()
+        ));
+    }
+    out.push_str(&format!(
+        "\n{:<22} {:<22} {:>9} {:>10} {:>12} {:>12}\n",
+        "TOPIC", "SUBSCRIBER", "RATE Hz", "COUNT", "HOP p50 µs", "HOP p99 µs"
+    ));
+    for stats in state.stats.values() {
+        for t in &stats.inputs {
+            out.push_str(&format!(
+                "{:<22} {:<22} {:>9.1} {:>10} {:>12.1} {:>12.1}\n",
+                t.topic, stats.instance, t.rate_hz, t.count, t.hop_p50_us, t.hop_p99_us
+            ));
+        }
+    }
+    out
+}

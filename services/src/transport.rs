@@ -1,0 +1,648 @@
+//! Typed tensor topics over iceoryx2 shared memory.
+//!
+//! A topic pairs a publish-subscribe service (a `[T]` slice plus a [`TensorHeader`]) with an
+//! event service of the same name: publishers notify after each send, subscribers sleep in a
+//! WaitSet and never spin. A payload is loaned in shared memory, written in place and sent; the
+//! receiving process reads the very same bytes.
+//!
+//! Start-up handshake: iceoryx2 drops samples sent before a subscriber has attached to its new
+//! connection (`../shared/reference/CRATES.md` §1.3). Each publisher therefore announces itself
+//! ([`EVENT_HELLO`]) until every planned consumer has answered on its own event id
+//! ([`ack_event`]), after attaching.
+
+use std::mem::MaybeUninit;
+use std::time::{Duration, Instant};
+
+use iceoryx2::node::Node;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::port::{BackpressureAction, BackpressureInfo};
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+use iceoryx2::sample_mut::SampleMut;
+use iceoryx2::service::attribute::{AttributeKey, AttributeValue};
+use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+use shared_types::{DType, Element, HeaderError, SCHEMA_VERSION, TensorHeader, topic};
+
+use crate::plan::TopicSpec;
+
+type Ipc = ipc::Service;
+
+/// Event id of "new data" notifications.
+pub const EVENT_DATA: usize = 0;
+/// Event id a publisher sends while it waits for its consumers to attach.
+pub const EVENT_HELLO: usize = 1;
+const ACK_BASE: usize = 16;
+/// Largest number of planned consumers a topic can have (event ids are at most 255).
+pub const MAX_CONSUMERS: usize = 255 - ACK_BASE;
+
+/// Event id with which planned consumer `slot` answers [`EVENT_HELLO`].
+pub fn ack_event(slot: usize) -> usize {
+    ACK_BASE + slot
+}
+
+/// Service attribute that records the wire schema of a topic.
+const SCHEMA_KEY: &str = "mmsim.schema";
+
+/// `CLOCK_MONOTONIC` in nanoseconds: the clock every header timestamp uses.
+pub fn now_ns() -> u64 {
+    let ts = nix::time::clock_gettime(nix::time::ClockId::CLOCK_MONOTONIC)
+        .expect("CLOCK_MONOTONIC is always available");
+    ts.tv_sec() as u64 * 1_000_000_000 + ts.tv_nsec() as u64
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum TransportError {
+    #[error(
+        "topic `{topic}` was created by a process that speaks another wire schema (it needs `{SCHEMA_KEY}` = {SCHEMA_VERSION} and element type `{dtype}`); stop the other run or rebuild both from the same source"
+    )]
+    SchemaMismatch { topic: String, dtype: &'static str },
+    #[error("cannot open topic `{topic}`: {cause}")]
+    Open { topic: String, cause: String },
+    #[error("cannot create a {role} on topic `{topic}`: {cause}")]
+    Port { topic: String, role: &'static str, cause: String },
+    #[error("a {len}-element tensor does not fit topic `{topic}`, planned for at most {max} elements")]
+    TooLarge { topic: String, len: usize, max: usize },
+    #[error("topic `{topic}`: {cause}")]
+    Io { topic: String, cause: String },
+    #[error("topic `{topic}` carried a bad message: {source}")]
+    BadMessage {
+        topic: String,
+        #[source]
+        source: HeaderError,
+    },
+}
+
+fn schema_attributes() -> AttributeVerifier {
+    let key = AttributeKey::try_from(SCHEMA_KEY).expect("a short key");
+    let value = AttributeValue::try_from(SCHEMA_VERSION.to_string().as_str()).expect("a short value");
+    AttributeVerifier::new().require(&key, &value).expect("one attribute fits")
+}
+
+fn service_name(topic: &str) -> Result<ServiceName, TransportError> {
+    ServiceName::new(&topic::service_name(topic)).map_err(|e| TransportError::Open {
+        topic: topic.to_string(),
+        cause: format!("invalid service name: {e:?}"),
+    })
+}
+
+/// The two iceoryx2 services behind one topic.
+struct Topic<T: Element> {
+    name: String,
+    pubsub: PubSubFactory<Ipc, [T], TensorHeader>,
+    event: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
+}
+
+impl<T: Element> Topic<T> {
+    fn open(node: &Node<Ipc>, spec: &TopicSpec) -> Result<Self, TransportError> {
+        if spec.dtype != T::DTYPE {
+            return Err(TransportError::Open {
+                topic: spec.name.clone(),
+                cause: format!(
+                    "the plan says it carries `{}` but this port is `{}`",
+                    spec.dtype.name(),
+                    T::DTYPE.name()
+                ),
+            });
+        }
+        let name = service_name(&spec.name)?;
+        let nodes = spec.max_publishers + spec.max_subscribers + 2;
+        let pubsub = node
+            .service_builder(&name)
+            .publish_subscribe::<[T]>()
+            .user_header::<TensorHeader>()
+            .enable_safe_overflow(false)
+            .subscriber_max_buffer_size(spec.buffer)
+            .subscriber_max_borrowed_samples(spec.buffer.max(2))
+            .max_publishers(spec.max_publishers)
+            .max_subscribers(spec.max_subscribers)
+            .max_nodes(nodes)
+            .open_or_create_with_attributes(&schema_attributes())
+            .map_err(|e| match e {
+                PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
+                    iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError::IncompatibleAttributes
+                    | iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError::IncompatibleTypes,
+                ) => TransportError::SchemaMismatch {
+                    topic: spec.name.clone(),
+                    dtype: T::DTYPE.name(),
+                },
+                other => TransportError::Open {
+                    topic: spec.name.clone(),
+                    cause: format!("{other:?}"),
+                },
+            })?;
+        let event = node
+            .service_builder(&name)
+            .event()
+            .max_notifiers(nodes)
+            .max_listeners(nodes)
+            .max_nodes(nodes)
+            .event_id_max_value(255)
+            .open_or_create()
+            .map_err(|e| TransportError::Open {
+                topic: spec.name.clone(),
+                cause: format!("event service: {e:?}"),
+            })?;
+        Ok(Self { name: spec.name.clone(), pubsub, event })
+    }
+}
+
+/// Publishes tensors of element type `T` on one topic.
+pub struct TensorPublisher<T: Element> {
+    topic: Topic<T>,
+    port: Publisher<Ipc, [T], TensorHeader>,
+    notifier: Notifier<Ipc>,
+    listener: Listener<Ipc>,
+    max_elements: usize,
+    consumers: usize,
+    sequence: u64,
+}
+
+impl<T: Element> TensorPublisher<T> {
+    /// Opens the topic and a publisher sized for its worst case. A subscriber whose buffer stays
+    /// full for `stall_timeout` is skipped for that sample (and the skip is logged), so a hung or
+    /// dead consumer cannot stall the pipeline.
+    pub fn open(node: &Node<Ipc>, spec: &TopicSpec, stall_timeout: Duration) -> Result<Self, TransportError> {
+        let topic = Topic::<T>::open(node, spec)?;
+        let port_err = |role, e: &dyn std::fmt::Debug| TransportError::Port {
+            topic: spec.name.clone(),
+            role,
+            cause: format!("{e:?}"),
+        };
+        let topic_name = spec.name.clone();
+        let port = topic
+            .pubsub
+            .publisher_builder()
+            .initial_max_slice_len(spec.max_elements.max(1))
+            .allocation_strategy(AllocationStrategy::Static)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .set_backpressure_handler(move |info: &BackpressureInfo| {
+                if info.elapsed_time < stall_timeout {
+                    BackpressureAction::Retry
+                } else {
+                    tracing::warn!(topic = %topic_name, receiver = info.receiver_port_id,
+                        "a subscriber kept its buffer full for {stall_timeout:?}; skipping it for this sample");
+                    BackpressureAction::DiscardData
+                }
+            })
+            .create()
+            .map_err(|e| port_err("publisher", &e))?;
+        let notifier = topic.event.notifier_builder().create().map_err(|e| port_err("notifier", &e))?;
+        let listener = topic.event.listener_builder().create().map_err(|e| port_err("listener", &e))?;
+        Ok(Self {
+            topic,
+            port,
+            notifier,
+            listener,
+            max_elements: spec.max_elements,
+            consumers: spec.consumers.len(),
+            sequence: 0,
+        })
+    }
+
+    pub fn topic(&self) -> &str {
+        &self.topic.name
+    }
+
+    /// Number of subscribers attached now.
+    pub fn subscribers(&self) -> usize {
+        self.topic.pubsub.dynamic_config().number_of_subscribers()
+    }
+
+    /// Announces this publisher until every planned consumer has attached, or `timeout` passes.
+    /// Returns the slots of the planned consumers that did not answer.
+    pub fn wait_for_consumers(&self, timeout: Duration) -> Result<Vec<usize>, TransportError> {
+        let mut acked = vec![false; self.consumers];
+        let start = Instant::now();
+        while acked.iter().any(|a| !a) && start.elapsed() < timeout {
+            self.port.update_connections().map_err(|e| self.io(format!("{e:?}")))?;
+            self.notifier
+                .notify_with_custom_event_id(EventId::new(EVENT_HELLO))
+                .map_err(|e| self.io(format!("{e:?}")))?;
+            self.listener
+                .timed_wait(
+                    |ev| {
+                        let id = ev.id.as_value();
+                        if id >= ACK_BASE && id - ACK_BASE < acked.len() {
+                            acked[id - ACK_BASE] = true;
+                        }
+                    },
+                    Duration::from_millis(20),
+                )
+                .map_err(|e| self.io(format!("{e:?}")))?;
+        }
+        Ok(acked.iter().enumerate().filter(|(_, a)| !**a).map(|(i, _)| i).collect())
+    }
+
+    fn io(&self, cause: String) -> TransportError {
+        TransportError::Io { topic: self.topic.name.clone(), cause }
+    }
+
+    /// Loans room for `len` elements in shared memory.
+    pub fn loan(&mut self, len: usize) -> Result<Loan<'_, T>, TransportError> {
+        if len > self.max_elements {
+            return Err(TransportError::TooLarge {
+                topic: self.topic.name.clone(),
+                len,
+                max: self.max_elements,
+            });
+        }
+        let sample = self
+            .port
+            .loan_slice_uninit(len)
+            .map_err(|e| self.io(format!("loan of {len} elements failed: {e:?}")))?;
+        Ok(Loan { publisher: self, sample })
+    }
+
+    /// Sends `data` with `header` (its dtype and shape must describe `data`).
+    pub fn publish(&mut self, header: TensorHeader, data: &[T]) -> Result<(), TransportError> {
+        let mut loan = self.loan(data.len())?;
+        loan.payload_mut().iter_mut().zip(data).for_each(|(dst, src)| {
+            dst.write(*src);
+        });
+        // SAFETY: every element was written by the loop above (the loan has `data.len()` elements).
+        unsafe { loan.assume_init() }.send(header)
+    }
+
+    fn send_sample(
+        &mut self,
+        mut sample: SampleMut<Ipc, [T], TensorHeader>,
+        mut header: TensorHeader,
+    ) -> Result<(), TransportError> {
+        header.dtype = T::DTYPE as u32;
+        header.schema_version = SCHEMA_VERSION;
+        header.sequence = self.sequence;
+        debug_assert_eq!(header.num_elements(), sample.payload().len(), "header shape vs payload");
+        header.sent_ns = now_ns();
+        *sample.user_header_mut() = header;
+        sample.send().map_err(|e| self.io(format!("send failed: {e:?}")))?;
+        self.sequence += 1;
+        self.notifier
+            .notify_with_custom_event_id(EventId::new(EVENT_DATA))
+            .map_err(|e| self.io(format!("notify failed: {e:?}")))?;
+        Ok(())
+    }
+}
+
+/// A payload loaned in shared memory, not yet written.
+pub struct Loan<'p, T: Element> {
+    publisher: &'p mut TensorPublisher<T>,
+    sample: iceoryx2::sample_mut_uninit::SampleMutUninit<Ipc, [MaybeUninit<T>], TensorHeader>,
+}
+
+impl<'p, T: Element> Loan<'p, T> {
+    /// The loaned elements, to be written in place.
+    pub fn payload_mut(&mut self) -> &mut [MaybeUninit<T>] {
+        self.sample.payload_mut()
+    }
+
+    /// Writes element `i` as `f(i)` for every element.
+    pub fn write_with(self, f: impl FnMut(usize) -> T) -> Written<'p, T> {
+        Written { publisher: self.publisher, sample: self.sample.write_from_fn(f) }
+    }
+
+    /// Copies `data` (of exactly the loaned length) into shared memory.
+    pub fn write_slice(self, data: &[T]) -> Written<'p, T> {
+        Written { publisher: self.publisher, sample: self.sample.write_from_slice(data) }
+    }
+
+    /// # Safety
+    /// Every element of [`Loan::payload_mut`] must have been written.
+    pub unsafe fn assume_init(self) -> Written<'p, T> {
+        Written { publisher: self.publisher, sample: unsafe { self.sample.assume_init() } }
+    }
+}
+
+/// A written payload, ready to send.
+pub struct Written<'p, T: Element> {
+    publisher: &'p mut TensorPublisher<T>,
+    sample: SampleMut<Ipc, [T], TensorHeader>,
+}
+
+impl<T: Element> Written<'_, T> {
+    pub fn payload(&self) -> &[T] {
+        self.sample.payload()
+    }
+
+    /// Sends the sample with `header`, stamping `sent_ns` last, and wakes the subscribers.
+    pub fn send(self, header: TensorHeader) -> Result<(), TransportError> {
+        self.publisher.send_sample(self.sample, header)
+    }
+}
+
+/// Receives tensors of element type `T` from one topic.
+pub struct TensorSubscriber<T: Element> {
+    topic: Topic<T>,
+    port: Subscriber<Ipc, [T], TensorHeader>,
+    listener: Listener<Ipc>,
+    notifier: Notifier<Ipc>,
+    /// Slot among the topic's planned consumers, if this subscriber is one.
+    slot: Option<usize>,
+}
+
+/// A received sample: header and payload, both still in shared memory.
+pub struct Received<T: Element> {
+    sample: Sample<Ipc, [T], TensorHeader>,
+    /// `CLOCK_MONOTONIC` when the subscriber took it.
+    pub received_ns: u64,
+}
+
+impl<T: Element> Received<T> {
+    pub fn header(&self) -> &TensorHeader {
+        self.sample.user_header()
+    }
+
+    pub fn payload(&self) -> &[T] {
+        self.sample.payload()
+    }
+
+    /// One-way hop latency: from the publisher's send to this subscriber holding the sample.
+    pub fn hop_ns(&self) -> u64 {
+        self.received_ns.saturating_sub(self.header().sent_ns)
+    }
+}
+
+impl<T: Element> TensorSubscriber<T> {
+    /// Opens the topic as the planned consumer `slot` (or as an unplanned observer with `None`).
+    pub fn open(node: &Node<Ipc>, spec: &TopicSpec, slot: Option<usize>) -> Result<Self, TransportError> {
+        let topic = Topic::<T>::open(node, spec)?;
+        let port_err = |role, e: &dyn std::fmt::Debug| TransportError::Port {
+            topic: spec.name.clone(),
+            role,
+            cause: format!("{e:?}"),
+        };
+        let port = topic.pubsub.subscriber_builder().create().map_err(|e| port_err("subscriber", &e))?;
+        let listener = topic.event.listener_builder().create().map_err(|e| port_err("listener", &e))?;
+        let notifier = topic.event.notifier_builder().create().map_err(|e| port_err("notifier", &e))?;
+        let sub = Self { topic, port, listener, notifier, slot };
+        sub.acknowledge()?;
+        Ok(sub)
+    }
+
+    pub fn topic(&self) -> &str {
+        &self.topic.name
+    }
+
+    pub fn listener(&self) -> &Listener<Ipc> {
+        &self.listener
+    }
+
+    /// Number of publishers attached now.
+    pub fn publishers(&self) -> usize {
+        self.topic.pubsub.dynamic_config().number_of_publishers()
+    }
+
+    /// Attaches to every publisher present and tells them so.
+    fn acknowledge(&self) -> Result<(), TransportError> {
+        self.port.update_connections().map_err(|e| self.io(format!("{e:?}")))?;
+        if let Some(slot) = self.slot
+            && self.publishers() > 0
+        {
+            self.notifier
+                .notify_with_custom_event_id(EventId::new(ack_event(slot)))
+                .map_err(|e| self.io(format!("{e:?}")))?;
+        }
+        Ok(())
+    }
+
+    fn io(&self, cause: String) -> TransportError {
+        TransportError::Io { topic: self.topic.name.clone(), cause }
+    }
+
+    /// Consumes the pending notifications, answering publishers that announced themselves.
+    /// Call it when the WaitSet reports this subscriber's listener.
+    pub fn drain_events(&self) -> Result<(), TransportError> {
+        let mut hello = false;
+        self.listener
+            .try_wait(|ev| hello |= ev.id.as_value() == EVENT_HELLO)
+            .map_err(|e| self.io(format!("{e:?}")))?;
+        if hello {
+            self.acknowledge()?;
+        }
+        Ok(())
+    }
+
+    /// Takes the next sample, if one is waiting; its header is checked against its payload.
+    pub fn receive(&self) -> Result<Option<Received<T>>, TransportError> {
+        let Some(sample) = self.port.receive().map_err(|e| self.io(format!("receive failed: {e:?}")))? else {
+            return Ok(None);
+        };
+        let received_ns = now_ns();
+        sample
+            .user_header()
+            .validate(T::DTYPE, sample.payload().len())
+            .map_err(|source| TransportError::BadMessage { topic: self.topic.name.clone(), source })?;
+        Ok(Some(Received { sample, received_ns }))
+    }
+
+    /// Blocks until a sample arrives or `timeout` passes (for simple single-input loops).
+    pub fn receive_timeout(&self, timeout: Duration) -> Result<Option<Received<T>>, TransportError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(r) = self.receive()? {
+                return Ok(Some(r));
+            }
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return Ok(None);
+            }
+            let mut hello = false;
+            self.listener
+                .timed_wait(|ev| hello |= ev.id.as_value() == EVENT_HELLO, left)
+                .map_err(|e| self.io(format!("{e:?}")))?;
+            if hello {
+                self.acknowledge()?;
+            }
+        }
+    }
+}
+
+/// The element type of a topic, chosen at run time.
+pub enum AnySubscriber {
+    U8(TensorSubscriber<u8>),
+    I32(TensorSubscriber<i32>),
+    F32(TensorSubscriber<f32>),
+}
+
+impl AnySubscriber {
+    pub fn open(node: &Node<Ipc>, spec: &TopicSpec, slot: Option<usize>) -> Result<Self, TransportError> {
+        Ok(match spec.dtype {
+            DType::U8 => Self::U8(TensorSubscriber::open(node, spec, slot)?),
+            DType::I32 => Self::I32(TensorSubscriber::open(node, spec, slot)?),
+            DType::F32 => Self::F32(TensorSubscriber::open(node, spec, slot)?),
+        })
+    }
+
+    pub fn listener(&self) -> &Listener<Ipc> {
+        match self {
+            Self::U8(s) => s.listener(),
+            Self::I32(s) => s.listener(),
+            Self::F32(s) => s.listener(),
+        }
+    }
+
+    pub fn topic(&self) -> &str {
+        match self {
+            Self::U8(s) => s.topic(),
+            Self::I32(s) => s.topic(),
+            Self::F32(s) => s.topic(),
+        }
+    }
+
+    pub fn drain_events(&self) -> Result<(), TransportError> {
+        match self {
+            Self::U8(s) => s.drain_events(),
+            Self::I32(s) => s.drain_events(),
+            Self::F32(s) => s.drain_events(),
+        }
+    }
+
+    pub fn publishers(&self) -> usize {
+        match self {
+            Self::U8(s) => s.publishers(),
+            Self::I32(s) => s.publishers(),
+            Self::F32(s) => s.publishers(),
+        }
+    }
+}
+
+/// The element type of a topic's publisher, chosen at run time.
+pub enum AnyPublisher {
+    U8(TensorPublisher<u8>),
+    I32(TensorPublisher<i32>),
+    F32(TensorPublisher<f32>),
+}
+
+impl AnyPublisher {
+    pub fn open(node: &Node<Ipc>, spec: &TopicSpec, stall_timeout: Duration) -> Result<Self, TransportError> {
+        Ok(match spec.dtype {
+            DType::U8 => Self::U8(TensorPublisher::open(node, spec, stall_timeout)?),
+            DType::I32 => Self::I32(TensorPublisher::open(node, spec, stall_timeout)?),
+            DType::F32 => Self::F32(TensorPublisher::open(node, spec, stall_timeout)?),
+        })
+    }
+
+    pub fn wait_for_consumers(&self, timeout: Duration) -> Result<Vec<usize>, TransportError> {
+        match self {
+            Self::U8(p) => p.wait_for_consumers(timeout),
+            Self::I32(p) => p.wait_for_consumers(timeout),
+            Self::F32(p) => p.wait_for_consumers(timeout),
+        }
+    }
+
+    pub fn topic(&self) -> &str {
+        match self {
+            Self::U8(p) => p.topic(),
+            Self::I32(p) => p.topic(),
+            Self::F32(p) => p.topic(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::run_dir::RunDir;
+
+    fn node(run: &RunDir, name: &str) -> Node<Ipc> {
+        NodeBuilder::new()
+            .name(&NodeName::new(name).unwrap())
+            .config(&run.iceoryx_config().unwrap())
+            .create::<Ipc>()
+            .unwrap()
+    }
+
+    fn spec(name: &str, dtype: DType, max: usize, consumers: &[&str]) -> TopicSpec {
+        TopicSpec {
+            name: name.into(),
+            dtype,
+            max_elements: max,
+            max_publishers: 2,
+            max_subscribers: 4,
+            buffer: 4,
+            consumers: consumers.iter().map(|s| s.to_string()).collect(),
+        }
+    }
+
+    #[test]
+    fn a_tensor_round_trips_with_its_header() {
+        let base = tempfile::tempdir().unwrap();
+        let run = RunDir::create(base.path()).unwrap();
+        let s = spec("test/roundtrip", DType::F32, 64, &["sub"]);
+        let data: Vec<f32> = (0..12).map(|i| i as f32 * 0.5).collect();
+        // The subscriber lives in its own thread, as it would in its own process.
+        let (run2, s2) = (run.clone(), s.clone());
+        let receiver = std::thread::spawn(move || {
+            let n = node(&run2, "sub");
+            let sub = TensorSubscriber::<f32>::open(&n, &s2, Some(0)).unwrap();
+            let r = sub.receive_timeout(Duration::from_secs(10)).unwrap().unwrap();
+            (r.payload().to_vec(), *r.header(), r.received_ns)
+        });
+        let n = node(&run, "pub");
+        let mut publisher = TensorPublisher::<f32>::open(&n, &s, Duration::from_secs(1)).unwrap();
+        assert!(publisher.wait_for_consumers(Duration::from_secs(10)).unwrap().is_empty());
+        let mut h = TensorHeader::new(42, DType::F32, &[3, 4]);
+        h.modality_mask = 0b101;
+        publisher.publish(h, &data).unwrap();
+        let (payload, header, received_ns) = receiver.join().unwrap();
+        assert_eq!(payload, data);
+        assert_eq!(header.clip_id, 42);
+        assert_eq!(header.shape(), vec![3, 4]);
+        assert_eq!(header.modality_mask, 0b101);
+        assert!(header.sent_ns > 0 && received_ns >= header.sent_ns);
+    }
+
+    #[test]
+    fn a_payload_larger_than_planned_is_refused() {
+        let base = tempfile::tempdir().unwrap();
+        let run = RunDir::create(base.path()).unwrap();
+        let n = node(&run, "t");
+        let mut p =
+            TensorPublisher::<u8>::open(&n, &spec("test/small", DType::U8, 8, &[]), Duration::from_secs(1))
+                .unwrap();
+        let err = p.publish(TensorHeader::new(0, DType::U8, &[9]), &[0; 9]).unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "a 9-element tensor does not fit topic `test/small`, planned for at most 8 elements"
+        );
+    }
+
+    #[test]
+    fn opening_a_topic_of_another_element_type_is_a_schema_error() {
+        let base = tempfile::tempdir().unwrap();
+        let run = RunDir::create(base.path()).unwrap();
+        let n = node(&run, "t");
+        let _f =
+            TensorPublisher::<f32>::open(&n, &spec("test/typed", DType::F32, 8, &[]), Duration::from_secs(1))
+                .unwrap();
+        let err =
+            TensorSubscriber::<u8>::open(&n, &spec("test/typed", DType::U8, 8, &[]), None).err().unwrap();
+        assert!(matches!(err, TransportError::SchemaMismatch { .. }), "{err}");
+        assert!(err.to_string().contains("another wire schema"), "{err}");
+    }
+
+    #[test]
+    fn opening_a_topic_of_another_schema_version_is_a_schema_error() {
+        let base = tempfile::tempdir().unwrap();
+        let run = RunDir::create(base.path()).unwrap();
+        let n = node(&run, "t");
+        // A writer of a future schema creates the topic with its own version attribute.
+        let key = AttributeKey::try_from(SCHEMA_KEY).unwrap();
+        let value = AttributeValue::try_from("999").unwrap();
+        let _other = n
+            .service_builder(&service_name("test/versioned").unwrap())
+            .publish_subscribe::<[f32]>()
+            .user_header::<TensorHeader>()
+            .enable_safe_overflow(false)
+            .create_with_attributes(&AttributeSpecifier::new().define(&key, &value).unwrap())
+            .unwrap();
+        let err = TensorSubscriber::<f32>::open(&n, &spec("test/versioned", DType::F32, 8, &[]), None)
+            .err()
+            .unwrap();
+        assert!(matches!(err, TransportError::SchemaMismatch { .. }), "{err}");
+    }
+}

@@ -1,0 +1,265 @@
+//! The dataflow runtime with diagnostic services: transport across processes, restarts, the stop
+//! ladder and pipeline validation.
+
+use std::time::{Duration, Instant};
+
+use nix::sys::signal::Signal;
+
+use crate::util::{Scratch, alive, pid_of, service, shm_files_of, signal, wait_child};
+
+/// A source of three element types and four shapes, a relay, a sink: three processes.
+fn chain(count: u64, interval_ms: u64, relay_restart: &str) -> String {
+    format!(
+        r#"
+[run]
+stop_timeout_ms = 1500
+
+[[service]]
+name = "source"
+kind = "pattern-source"
+outputs = ["test/f", "test/u", "test/i"]
+dtypes = ["f32", "u8", "i32"]
+shapes = [[7], [3, 5, 2], [64, 64, 3], [1, 2, 3, 4, 5, 2]]
+count = {count}
+interval_ms = {interval_ms}
+
+[[service]]
+name = "relay"
+kind = "relay"
+inputs = ["test/f", "test/u", "test/i"]
+outputs = ["relayed/f", "relayed/u", "relayed/i"]
+restart = "{relay_restart}"
+backoff_ms = 50
+
+[[service]]
+name = "sink"
+kind = "pattern-sink"
+inputs = ["relayed/f", "relayed/u", "relayed/i"]
+"#
+    )
+}
+
+#[test]
+fn tensors_of_several_shapes_and_dtypes_cross_three_processes_intact() {
+    let s = Scratch::new();
+    let p = s.write("pipeline.toml", &chain(40, 2, "on-failure"));
+    let mut up = s.up(&p, &[]);
+    let status = wait_child(&mut up, Duration::from_secs(60), || s.up_log());
+    assert!(status.success(), "mmsim up failed:\n{}", s.up_log());
+
+    let report = s.run_json("sink-sink.json");
+    for (topic, dtype) in [("relayed/f", "f32"), ("relayed/u", "u8"), ("relayed/i", "i32")] {
+        let t = &report["topics"][topic];
+        assert_eq!(t["dtype"], dtype, "{topic}");
+        assert_eq!(t["received"], 40, "{topic}: {t}");
+        assert_eq!(t["intact"], 40, "{topic}: every element matches the pattern");
+        assert_eq!(t["corrupt"], 0, "{topic}");
+        let ids: Vec<u64> = t["clip_ids"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
+        assert_eq!(ids, (0..40).collect::<Vec<_>>(), "{topic}: clip ids in order");
+        assert_eq!(t["shapes"].as_array().unwrap().len(), 4, "{topic}: all four shapes");
+        // The source's ingest stamp travelled through the relay to the sink.
+        let age = t["max_age_us"].as_f64().unwrap();
+        assert!(age > 0.0 && age < 5e6, "{topic}: header timestamps survive the hop (age {age} µs)");
+        assert_eq!(t["end_of_stream"], true);
+    }
+    let state = s.state().unwrap();
+    assert_eq!(state["running"], false);
+    for name in ["source", "relay", "sink"] {
+        assert_eq!(service(&state, name)["state"], "exited", "{name}");
+        assert_eq!(service(&state, name)["last_exit"], "exit 0", "{name}");
+    }
+}
+
+#[test]
+fn a_killed_service_is_restarted_and_the_flow_resumes() {
+    let s = Scratch::new();
+    let p = s.write("pipeline.toml", &chain(300, 10, "on-failure"));
+    let mut up = s.up(&p, &[]);
+    // Let some clips through, then kill the relay.
+    let state = s.wait_state(Duration::from_secs(30), |st| {
+        st["stats"].as_object().is_some_and(|m| {
+            m.get("sink").is_some_and(|sink| {
+                sink["inputs"].as_array().is_some_and(|i| i.iter().any(|t| t["count"].as_u64() > Some(20)))
+            })
+        })
+    });
+    let relay = pid_of(&state, "relay").expect("relay runs");
+    signal(relay, Signal::SIGKILL);
+    let state = s.wait_state(Duration::from_secs(20), |st| {
+        service(st, "relay")["restarts"] == 1 && service(st, "relay")["state"] == "running"
+    });
+    assert_eq!(service(&state, "relay")["last_exit"], "signal SIGKILL");
+    assert!(
+        state["cleanups"].as_array().unwrap().iter().any(|c| c == "relay"),
+        "the dead relay's resources were removed: {state}"
+    );
+    let status = wait_child(&mut up, Duration::from_secs(60), || s.up_log());
+    assert!(status.success(), "{}", s.up_log());
+
+    let report = s.run_json("sink-sink.json");
+    let t = &report["topics"]["relayed/f"];
+    let ids: Vec<u64> = t["clip_ids"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
+    assert_eq!(t["corrupt"], 0);
+    assert_eq!(ids.last(), Some(&299), "the flow resumed to the end after the restart");
+    assert!(ids.windows(2).all(|w| w[0] < w[1]), "clips stay in order across the restart");
+    assert_eq!(t["end_of_stream"], true);
+}
+
+#[test]
+fn with_restart_never_a_killed_service_stays_down_and_the_others_keep_running() {
+    let s = Scratch::new();
+    // Two chains from one source: `relay` restarts, `fragile` does not.
+    let text = chain(250, 10, "on-failure")
+        + r#"
+[[service]]
+name = "fragile"
+kind = "relay"
+inputs = ["test/u"]
+outputs = ["fragile/u"]
+restart = "never"
+
+[[service]]
+name = "sink2"
+kind = "pattern-sink"
+inputs = ["fragile/u"]
+"#;
+    let p = s.write("pipeline.toml", &text);
+    let mut up = s.up(&p, &[]);
+    let state = s.wait_state(Duration::from_secs(30), |st| {
+        pid_of(st, "fragile").is_some() && st["stats"].get("sink2").is_some()
+    });
+    signal(pid_of(&state, "fragile").unwrap(), Signal::SIGKILL);
+    let state = s.wait_state(Duration::from_secs(10), |st| service(st, "fragile")["state"] == "failed");
+    assert_eq!(service(&state, "fragile")["restarts"], 0);
+    // The first chain finishes the whole stream.
+    s.wait_state(Duration::from_secs(60), |st| service(st, "sink")["state"] == "exited");
+    let report = s.run_json("sink-sink.json");
+    assert_eq!(report["topics"]["relayed/u"]["received"], 250);
+    assert_eq!(report["topics"]["relayed/u"]["intact"], 250);
+    // sink2 waits forever for an end of stream that cannot come: stop the run.
+    let sup = s.state().unwrap()["supervisor_pid"].as_i64().unwrap() as i32;
+    signal(sup, Signal::SIGINT);
+    wait_child(&mut up, Duration::from_secs(20), || s.up_log());
+    let state = s.state().unwrap();
+    assert_eq!(service(&state, "fragile")["state"], "failed");
+    assert_eq!(service(&state, "sink2")["state"], "stopped");
+}
+
+#[test]
+fn ctrl_c_stops_everything_within_the_ladder_and_leaves_nothing_behind() {
+    let s = Scratch::new();
+    let p = s.write("pipeline.toml", &chain(100_000, 5, "always"));
+    let mut up = s.up(&p, &[]);
+    let state = s.wait_state(Duration::from_secs(30), |st| {
+        ["source", "relay", "sink"].iter().all(|n| pid_of(st, n).is_some())
+            && st["stats"].get("sink").is_some()
+    });
+    let pids: Vec<i32> = ["source", "relay", "sink"].iter().map(|n| pid_of(&state, n).unwrap()).collect();
+    let id = state["run_id"].as_str().unwrap().to_string();
+    assert!(!shm_files_of(&id).is_empty(), "the run uses shared memory under its own prefix");
+
+    let sup = state["supervisor_pid"].as_i64().unwrap() as i32;
+    let start = Instant::now();
+    signal(sup, Signal::SIGINT);
+    // Three rungs of 1.5 s at most, plus the supervisor's own cleanup.
+    let status = wait_child(&mut up, Duration::from_secs(6), || s.up_log());
+    let took = start.elapsed();
+    assert!(status.success(), "{}", s.up_log());
+    assert!(took < Duration::from_millis(4500 + 1000), "stopping took {took:?}");
+    for pid in pids {
+        assert!(!alive(pid), "child {pid} is still alive");
+    }
+    assert_eq!(shm_files_of(&id), Vec::<String>::new(), "no shared-memory file of the run is left");
+    let state = s.state().unwrap();
+    assert_eq!(state["running"], false);
+    for n in ["source", "relay", "sink"] {
+        assert_eq!(service(&state, n)["state"], "stopped");
+    }
+}
+
+/// Runs `mmsim up` on `text` and returns its stderr, asserting it was refused before starting.
+fn refused(s: &Scratch, text: &str) -> String {
+    let p = s.write("bad.toml", text);
+    let out = s.cmd(&["up", p.to_str().unwrap(), "--quiet"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2), "mmsim up must refuse the file");
+    assert!(!s.runs().join("latest").exists(), "nothing may start for an invalid pipeline");
+    String::from_utf8(out.stderr).unwrap()
+}
+
+#[test]
+fn every_invalid_pipeline_is_rejected_with_key_line_and_expectation() {
+    let s = Scratch::new();
+    let good = chain(10, 0, "never");
+
+    let err = refused(&s, &good.replace("backoff_ms = 50", "backof_ms = 50"));
+    assert!(
+        err.contains("bad.toml:line 20: `backof_ms`: unknown field `backof_ms`, expected one of"),
+        "{err}"
+    );
+
+    let err = refused(&s, &good.replace("name = \"sink\"", "name = \"relay\""));
+    assert!(err.contains("line 23: `service[2].name`: duplicate service name `relay` (first declared by service[1]); expected names to be unique"), "{err}");
+
+    let err = refused(&s, &good.replace("inputs = [\"relayed/f\",", "inputs = [\"relayed/x\","));
+    assert!(
+        err.contains("`service[2].inputs[0]`: no enabled service publishes `relayed/x`; expected one of:"),
+        "{err}"
+    );
+
+    let err = refused(&s, &good.replace("stop_timeout_ms = 1500", "stop_timeout_ms = 0"));
+    assert!(err.contains("line 3: `run.stop_timeout_ms`: 0 is out of range; expected 10 to 600000"), "{err}");
+
+    let err = refused(&s, &good.replace("restart = \"never\"", "restart = \"never\"\nmax_restarts = 5000"));
+    assert!(err.contains("`service[1].max_restarts`: 5000 is out of range; expected 0 to 1000"), "{err}");
+
+    let err =
+        refused(&s, &good.replace("kind = \"relay\"", "kind = \"relay\"\nbinary = \"/nonexistent/mmsim\""));
+    assert!(
+        err.contains(
+            "`service[1].binary`: `/nonexistent/mmsim` is not an executable file; expected a built `mmsim`"
+        ),
+        "{err}"
+    );
+
+    let model = r#"
+[run]
+checkpoint = "ckpt"
+
+[[service]]
+name = "source"
+kind = "pattern-source"
+outputs = ["sensor/emg"]
+shapes = [[12, 16]]
+
+[[service]]
+name = "encoder-emg"
+kind = "encoder"
+modality = "emg"
+inputs = ["sensor/emg"]
+outputs = ["feature/emg"]
+"#;
+    std::fs::create_dir_all(s.path("ckpt")).unwrap();
+    let err = refused(&s, model);
+    assert!(err.contains("line 3: `run.checkpoint`: model file `"), "{err}");
+    assert!(err.contains("ckpt/encoder_emg.safetensors` (needed by `encoder-emg`) does not exist; expected a checkpoint written by `mmsim train`"), "{err}");
+
+    let err = refused(&s, "[run]\nseed = \"zero\"\n");
+    assert!(err.contains("line 2"), "a type error names its line: {err}");
+}
+
+#[test]
+fn ps_lists_the_services_of_the_latest_run() {
+    let s = Scratch::new();
+    let p = s.write("pipeline.toml", &chain(5, 0, "never"));
+    let mut up = s.up(&p, &[]);
+    wait_child(&mut up, Duration::from_secs(60), || s.up_log());
+    let out = s.cmd(&["ps"]).output().unwrap();
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert!(out.status.success());
+    for n in ["source", "relay", "sink"] {
+        assert!(
+            text.lines().any(|l| l.starts_with(n) && l.contains("exited") && l.contains("exit 0")),
+            "{text}"
+        );
+    }
+}

@@ -1,0 +1,141 @@
+//! Helpers shared by the end-to-end tests.
+
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+/// The `mmsim` binary under test.
+pub fn mmsim() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_mmsim"))
+}
+
+/// A scratch directory with its own run base, so tests never see each other's runs.
+pub struct Scratch {
+    pub dir: tempfile::TempDir,
+}
+
+impl Scratch {
+    pub fn new() -> Self {
+        Self { dir: tempfile::tempdir().expect("temp dir") }
+    }
+
+    pub fn path(&self, rel: &str) -> PathBuf {
+        self.dir.path().join(rel)
+    }
+
+    pub fn runs(&self) -> PathBuf {
+        self.path("runs")
+    }
+
+    pub fn write(&self, rel: &str, text: &str) -> PathBuf {
+        let p = self.path(rel);
+        fs::write(&p, text).expect("write");
+        p
+    }
+
+    /// `mmsim <args>` with this scratch's run base, output captured.
+    pub fn cmd(&self, args: &[&str]) -> Command {
+        let mut c = mmsim();
+        c.args(args)
+            .current_dir(self.dir.path())
+            .env("MMSIM_RUN_BASE", self.runs())
+            .env("RUST_LOG", "info,iceoryx2=warn");
+        c
+    }
+
+    /// Starts `mmsim up <pipeline> --quiet` in the background, its stderr in `up.log`.
+    pub fn up(&self, pipeline: &Path, extra: &[&str]) -> Child {
+        let log = fs::File::create(self.path("up.log")).expect("log");
+        let mut args = vec!["up", pipeline.to_str().unwrap(), "--quiet"];
+        args.extend_from_slice(extra);
+        self.cmd(&args).stdout(Stdio::null()).stderr(log).spawn().expect("spawn mmsim up")
+    }
+
+    pub fn up_log(&self) -> String {
+        fs::read_to_string(self.path("up.log")).unwrap_or_default()
+    }
+
+    /// The latest run's directory.
+    pub fn run_dir(&self) -> PathBuf {
+        fs::canonicalize(self.runs().join("latest")).expect("a run exists")
+    }
+
+    /// The latest run's `state.json`, once it exists.
+    pub fn state(&self) -> Option<Value> {
+        let text = fs::read_to_string(self.runs().join("latest/state.json")).ok()?;
+        serde_json::from_str(&text).ok()
+    }
+
+    /// Polls the state until `pred` holds.
+    pub fn wait_state(&self, timeout: Duration, pred: impl Fn(&Value) -> bool) -> Value {
+        let start = Instant::now();
+        loop {
+            if let Some(s) = self.state()
+                && pred(&s)
+            {
+                return s;
+            }
+            assert!(start.elapsed() < timeout, "state not reached in {timeout:?}; log:\n{}", self.up_log());
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    /// A JSON file the run wrote, e.g. a pattern sink's report.
+    pub fn run_json(&self, name: &str) -> Value {
+        let text = fs::read_to_string(self.run_dir().join(name))
+            .unwrap_or_else(|e| panic!("{name}: {e}\n{}", self.up_log()));
+        serde_json::from_str(&text).expect("json")
+    }
+}
+
+/// The state entry of service `name`.
+pub fn service<'a>(state: &'a Value, name: &str) -> &'a Value {
+    state["services"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["name"] == name)
+        .unwrap_or_else(|| panic!("no service {name} in {state}"))
+}
+
+pub fn pid_of(state: &Value, name: &str) -> Option<i32> {
+    service(state, name)["pid"].as_i64().map(|p| p as i32)
+}
+
+pub fn alive(pid: i32) -> bool {
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid), None).is_ok()
+}
+
+pub fn signal(pid: i32, sig: nix::sys::signal::Signal) {
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid), sig).expect("signal");
+}
+
+/// Waits for a child with a timeout; kills it and panics on timeout.
+pub fn wait_child(child: &mut Child, timeout: Duration, log: impl Fn() -> String) -> ExitStatus {
+    let start = Instant::now();
+    loop {
+        if let Some(status) = child.try_wait().expect("try_wait") {
+            return status;
+        }
+        if start.elapsed() > timeout {
+            let _ = child.kill();
+            panic!("process did not end within {timeout:?}; log:\n{}", log());
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Shared-memory files of the run with id `id`.
+pub fn shm_files_of(id: &str) -> Vec<String> {
+    fs::read_dir("/dev/shm")
+        .map(|d| {
+            d.filter_map(Result::ok)
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| n.starts_with(&format!("mm{id}_")))
+                .collect()
+        })
+        .unwrap_or_default()
+}
