@@ -87,18 +87,23 @@ pub fn run(args: BenchTransportArgs) -> Result<ExitCode> {
     run.write_json(PLAN_FILE, &plan())?;
     let socket_path = run.file("bench.sock");
     let listener = UnixListener::bind(&socket_path).context("cannot bind the benchmark socket")?;
-    let exe = std::env::current_exe()?;
-    let mut peer = Command::new(exe)
-        .args(["bench", "transport-peer", "--run-dir"])
-        .arg(&run.path)
-        .arg("--socket")
-        .arg(&socket_path)
-        .stdin(Stdio::null())
-        .spawn()
-        .context("cannot start the benchmark peer")?;
-
-    let result = measure(&run, &listener, &args);
-    let _ = peer.wait();
+    let result = {
+        let plan = plan();
+        let cfg = run.iceoryx_config()?;
+        let node = NodeBuilder::new()
+            .name(&NodeName::new("bench").expect("valid"))
+            .config(&cfg)
+            .create::<Ipc>()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let publisher =
+            TensorPublisher::<u8>::open(&node, plan.get(PAYLOAD).unwrap(), Duration::from_secs(30))?;
+        let replies = TensorSubscriber::<u8>::open(&node, plan.get(REPLY).unwrap(), Some(0))?;
+        let bare = BarePublisher::open(&node)?;
+        let mut peer = spawn_peer(&run, &socket_path)?;
+        let result = measure(publisher, &replies, &bare, &listener, &args);
+        let _ = peer.wait();
+        result
+    };
     let _ = std::fs::remove_dir_all(&base);
     let rows = result?;
     if args.json {
@@ -121,6 +126,68 @@ pub fn run(args: BenchTransportArgs) -> Result<ExitCode> {
         }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+fn spawn_peer(run: &RunDir, socket: &std::path::Path) -> Result<std::process::Child> {
+    Command::new(std::env::current_exe()?)
+        .args(["bench", "transport-peer", "--run-dir"])
+        .arg(&run.path)
+        .arg("--socket")
+        .arg(socket)
+        .stdin(Stdio::null())
+        .spawn()
+        .context("cannot start the benchmark peer")
+}
+
+/// The header of the bare iceoryx2 baseline: the send timestamp and the phase flags.
+#[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
+#[type_name("mmsim.BenchHeader")]
+#[repr(C)]
+struct BareHeader {
+    sent_ns: u64,
+    flags: u32,
+}
+
+const BARE: &str = "mmsim/bench/bare";
+
+/// iceoryx2 as its own examples use it (slice payload, user header, event notify), with none of
+/// mmsim's layers: the baseline mmsim's overhead is read against.
+struct BarePublisher {
+    port: iceoryx2::port::publisher::Publisher<Ipc, [u8], BareHeader>,
+    notifier: iceoryx2::port::notifier::Notifier<Ipc>,
+}
+
+impl BarePublisher {
+    fn open(node: &iceoryx2::node::Node<Ipc>) -> Result<Self> {
+        let e = |e: &dyn std::fmt::Debug| anyhow::anyhow!("bare iceoryx2: {e:?}");
+        let name = ServiceName::new(BARE).map_err(|x| e(&x))?;
+        let pubsub = node
+            .service_builder(&name)
+            .publish_subscribe::<[u8]>()
+            .user_header::<BareHeader>()
+            .enable_safe_overflow(false)
+            .subscriber_max_buffer_size(8)
+            .open_or_create()
+            .map_err(|x| e(&x))?;
+        let port = pubsub
+            .publisher_builder()
+            .initial_max_slice_len(*SIZES.last().unwrap())
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .create()
+            .map_err(|x| e(&x))?;
+        let event = node.service_builder(&name).event().open_or_create().map_err(|x| e(&x))?;
+        let notifier = event.notifier_builder().create().map_err(|x| e(&x))?;
+        Ok(Self { port, notifier })
+    }
+
+    fn send(&self, n: usize, flags: u32, seq: u64) -> Result<()> {
+        let sample = self.port.loan_slice_uninit(n).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let mut sample = sample.write_from_fn(|k| (k as u64 ^ seq) as u8);
+        *sample.user_header_mut() = BareHeader { sent_ns: now_ns(), flags };
+        sample.send().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        self.notifier.notify().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        Ok(())
+    }
 }
 
 fn summarize(
@@ -146,17 +213,13 @@ fn summarize(
     }
 }
 
-fn measure(run: &RunDir, listener: &UnixListener, args: &BenchTransportArgs) -> Result<Vec<Row>> {
-    let plan = plan();
-    let cfg = run.iceoryx_config()?;
-    let node = NodeBuilder::new()
-        .name(&NodeName::new("bench").expect("valid"))
-        .config(&cfg)
-        .create::<Ipc>()
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    let mut publisher =
-        TensorPublisher::<u8>::open(&node, plan.get(PAYLOAD).unwrap(), Duration::from_secs(30))?;
-    let replies = TensorSubscriber::<u8>::open(&node, plan.get(REPLY).unwrap(), Some(0))?;
+fn measure(
+    mut publisher: TensorPublisher<u8>,
+    replies: &TensorSubscriber<u8>,
+    bare: &BarePublisher,
+    listener: &UnixListener,
+    args: &BenchTransportArgs,
+) -> Result<Vec<Row>> {
     let missing = publisher.wait_for_consumers(Duration::from_secs(30))?;
     if !missing.is_empty() {
         bail!("the benchmark peer did not attach");
@@ -184,19 +247,38 @@ fn measure(run: &RunDir, listener: &UnixListener, args: &BenchTransportArgs) -> 
                 std::thread::sleep(PACE);
             }
             send(&mut publisher, 1, LATENCY | mode | END, 0)?;
-            let lat = reply(&replies)?;
+            let lat = reply(replies)?;
             let first = now_ns();
             for i in 0..args.messages {
                 send(&mut publisher, size, THROUGHPUT | mode, i as u64)?;
             }
             send(&mut publisher, 1, THROUGHPUT | mode | END, 0)?;
-            let thr = reply(&replies)?;
+            let thr = reply(replies)?;
             let receive = if mode == SPIN { "spin-then-block" } else { "waitset" };
             rows.push(summarize("iceoryx2", receive, size, &lat, &thr, first));
             tracing::info!(size, receive, "iceoryx2 measured");
         }
     }
     send(&mut publisher, 1, QUIT, 0)?;
+    // The peer attaches to the bare service, then says so.
+    reply(replies)?;
+    for &size in &SIZES {
+        for i in 0..args.samples {
+            bare.send(size, LATENCY, i as u64)?;
+            std::thread::sleep(PACE);
+        }
+        bare.send(1, LATENCY | END, 0)?;
+        let lat = reply(replies)?;
+        let first = now_ns();
+        for i in 0..args.messages {
+            bare.send(size, THROUGHPUT, i as u64)?;
+        }
+        bare.send(1, THROUGHPUT | END, 0)?;
+        let thr = reply(replies)?;
+        rows.push(summarize("iceoryx2-bare", "waitset", size, &lat, &thr, first));
+        tracing::info!(size, "bare iceoryx2 measured");
+    }
+    bare.send(1, QUIT, 0)?;
 
     let (mut stream, _) = listener.accept().context("the benchmark peer did not connect to the socket")?;
     let mut answers = BufReader::new(stream.try_clone()?);
@@ -235,6 +317,64 @@ fn measure(run: &RunDir, listener: &UnixListener, args: &BenchTransportArgs) -> 
     Ok(rows)
 }
 
+/// The receiving side of the bare iceoryx2 baseline.
+fn bare_peer(node: &iceoryx2::node::Node<Ipc>, replies: &mut TensorPublisher<u8>) -> Result<()> {
+    use iceoryx2::port::update_connections::UpdateConnections;
+    let e = |e: &dyn std::fmt::Debug| anyhow::anyhow!("bare iceoryx2: {e:?}");
+    let name = ServiceName::new(BARE).map_err(|x| e(&x))?;
+    let pubsub = node
+        .service_builder(&name)
+        .publish_subscribe::<[u8]>()
+        .user_header::<BareHeader>()
+        .enable_safe_overflow(false)
+        .subscriber_max_buffer_size(8)
+        .open_or_create()
+        .map_err(|x| e(&x))?;
+    let sub = pubsub.subscriber_builder().create().map_err(|x| e(&x))?;
+    let event = node.service_builder(&name).event().open_or_create().map_err(|x| e(&x))?;
+    let listener = event.listener_builder().create().map_err(|x| e(&x))?;
+    sub.update_connections().map_err(|x| e(&x))?;
+    let reply = |replies: &mut TensorPublisher<u8>, r: &PeerReport| -> Result<()> {
+        let bytes = serde_json::to_vec(r)?;
+        replies.publish(TensorHeader::new(0, DType::U8, &[bytes.len()]), &bytes)?;
+        Ok(())
+    };
+    reply(replies, &PeerReport::default())?;
+    let waitset = WaitSetBuilder::new().create::<Ipc>().map_err(|x| e(&x))?;
+    let _guard = waitset.attach_notification(&listener).map_err(|x| e(&x))?;
+    let mut report = PeerReport::default();
+    loop {
+        let Some(s) = sub.receive().map_err(|x| e(&x))? else {
+            listener.try_wait(|_| {}).map_err(|x| e(&x))?;
+            if sub.has_samples().unwrap_or(false) {
+                continue;
+            }
+            waitset
+                .wait_and_process_once_with_timeout(
+                    |_| CallbackProgression::Continue,
+                    Duration::from_secs(120),
+                )
+                .map_err(|x| e(&x))?;
+            continue;
+        };
+        let now = now_ns();
+        let h = *s.user_header();
+        if h.flags & QUIT != 0 {
+            return Ok(());
+        }
+        if h.flags & END != 0 {
+            reply(replies, &report)?;
+            report = PeerReport::default();
+        } else if h.flags & LATENCY != 0 {
+            report.hops_ns.push(now.saturating_sub(h.sent_ns));
+        } else {
+            report.checksum = report.checksum.wrapping_add(checksum(s.payload()));
+            report.count += 1;
+            report.last_ns = now_ns();
+        }
+    }
+}
+
 fn frame_quit(stream: &mut UnixStream) -> Result<()> {
     let mut b = Vec::new();
     b.extend_from_slice(&now_ns().to_le_bytes());
@@ -256,8 +396,30 @@ pub fn peer(args: TransportPeerArgs) -> Result<ExitCode> {
         .create::<Ipc>()
         .map_err(|e| anyhow::anyhow!("{e:?}"))?;
     let sub = TensorSubscriber::<u8>::open(&node, plan.get(PAYLOAD).unwrap(), Some(0))?;
+    // The benchmark's reply subscriber exists before this process starts, so no handshake.
     let mut replies = TensorPublisher::<u8>::open(&node, plan.get(REPLY).unwrap(), Duration::from_secs(30))?;
-    replies.wait_for_consumers(Duration::from_secs(30))?;
+    let waitset = WaitSetBuilder::new().create::<Ipc>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let _guard = waitset.attach_notification(sub.listener()).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    // Blocks in the WaitSet (epoll on the listener) until a sample is there.
+    let blocking_receive = || -> Result<Option<crate::transport::Received<u8>>> {
+        let deadline = Instant::now() + Duration::from_secs(120);
+        loop {
+            if let Some(r) = sub.receive()? {
+                return Ok(Some(r));
+            }
+            // Nothing waiting: consume the notifications, look once more, then sleep.
+            sub.drain_events()?;
+            if let Some(r) = sub.receive()? {
+                return Ok(Some(r));
+            }
+            if Instant::now() > deadline {
+                return Ok(None);
+            }
+            waitset
+                .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, Duration::from_secs(1))
+                .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        }
+    };
 
     let mut report = PeerReport::default();
     let mut spin = false;
@@ -270,12 +432,12 @@ pub fn peer(args: TransportPeerArgs) -> Result<ExitCode> {
                     break Some(r);
                 }
                 if start.elapsed() > Duration::from_millis(5) {
-                    break sub.receive_timeout(Duration::from_secs(120))?;
+                    break blocking_receive()?;
                 }
                 std::hint::spin_loop();
             }
         } else {
-            sub.receive_timeout(Duration::from_secs(120))?
+            blocking_receive()?
         };
         let Some(r) = r else { bail!("the benchmark stopped sending") };
         let h = *r.header();
@@ -300,6 +462,8 @@ pub fn peer(args: TransportPeerArgs) -> Result<ExitCode> {
             report.last_ns = now_ns();
         }
     }
+
+    bare_peer(&node, &mut replies)?;
 
     let stream = UnixStream::connect(&args.socket).context("cannot connect to the benchmark socket")?;
     let mut reader = BufReader::with_capacity(1 << 20, stream.try_clone()?);
