@@ -7,6 +7,15 @@ use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
+/// Tests edit HDF5 files while other tests spawn processes, and a child inherits (until it
+/// ends) the flock of any file open at its fork: HDF5's advisory locks would make unrelated
+/// tests fail at random. The tests therefore run HDF5 without file locking, children included.
+pub fn no_hdf5_locks() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    // SAFETY: set once, before this process's tests open HDF5 files or spawn children.
+    ONCE.call_once(|| unsafe { std::env::set_var("HDF5_USE_FILE_LOCKING", "FALSE") });
+}
+
 /// The `mmsim` binary under test.
 pub fn mmsim() -> Command {
     Command::new(env!("CARGO_BIN_EXE_mmsim"))
@@ -38,6 +47,7 @@ impl Scratch {
 
     /// `mmsim <args>` with this scratch's run base, output captured.
     pub fn cmd(&self, args: &[&str]) -> Command {
+        no_hdf5_locks();
         let mut c = mmsim();
         c.args(args)
             .current_dir(self.dir.path())

@@ -30,6 +30,12 @@ pub enum Command {
     Swap(SwapArgs),
     /// Check this machine for what mmsim needs, and find resources of crashed runs
     Doctor(DoctorArgs),
+    /// Generate the synthetic world: ActionSense-layout recordings with their camera videos
+    Synth(SynthArgs),
+    /// Turn ActionSense recordings and their world-camera videos into a clip dataset
+    Prepare(PrepareArgs),
+    /// Print a recording's or clip dataset's streams and check them
+    Inspect(InspectArgs),
     /// Run one service process (the supervisor starts these)
     Service(ServiceArgs),
     /// Measure the transport or the model
@@ -168,4 +174,63 @@ pub struct TransportPeerArgs {
     pub run_dir: PathBuf,
     #[arg(long)]
     pub socket: PathBuf,
+}
+
+#[derive(Debug, Args)]
+pub struct SynthArgs {
+    /// Directory for the recordings (`S00.hdf5`, `S00_eye-tracking-video-world_frame.mp4`, ...)
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Number of subjects (the paper holds subject 5 out, so at least 6 give a test split)
+    #[arg(long, default_value_t = 6)]
+    pub subjects: u32,
+    /// Minutes of recording per subject
+    #[arg(long, default_value_t = 2.0)]
+    pub minutes: f64,
+    /// Seed of every random choice
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+#[derive(Debug, Args)]
+pub struct PrepareArgs {
+    /// An ActionSense recording (repeat for several, each with its `--video`)
+    #[arg(long)]
+    pub recording: Vec<PathBuf>,
+    /// The world-camera video of the recording at the same position
+    #[arg(long)]
+    pub video: Vec<PathBuf>,
+    /// Take every `*.hdf5` in this directory with its `*_eye-tracking-video-world_frame.mp4`
+    #[arg(long)]
+    pub dir: Option<PathBuf>,
+    /// The clip dataset to write
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Frame size in pixels (square, centre-cropped)
+    #[arg(long, default_value_t = 64)]
+    pub size: usize,
+    /// Frame rate of the clip clock
+    #[arg(long, default_value_t = 10.0)]
+    pub fps: f64,
+    /// Context frames per clip
+    #[arg(long, default_value_t = 4)]
+    pub history: usize,
+    /// Predicted frames per clip
+    #[arg(long, default_value_t = 8)]
+    pub horizon: usize,
+    /// Clock frames between clip starts
+    #[arg(long, default_value_t = 4)]
+    pub stride: usize,
+    /// Subjects held out for testing
+    #[arg(long, value_delimiter = ',', default_value = "5")]
+    pub test_subjects: Vec<u32>,
+    /// Subjects held out for validation
+    #[arg(long, value_delimiter = ',', default_value = "4")]
+    pub val_subjects: Vec<u32>,
+}
+
+#[derive(Debug, Args)]
+pub struct InspectArgs {
+    /// A recording (`.hdf5`) or a clip dataset
+    pub file: PathBuf,
 }

@@ -7,6 +7,7 @@
 //! - [`pipeline_file`]: loading `pipeline.toml`, with the checks that need the file system.
 //! - [`supervisor`]: `mmsim up`: starts, reaps, restarts, swaps and stops the service processes.
 //! - [`service`]: the service processes, one file each.
+//! - [`data`]: ActionSense recordings, clip datasets and the synthetic world.
 //! - [`doctor`]: `mmsim doctor`.
 //! - [`bench`]: `mmsim bench`.
 //! - [`cli`], [`commands`]: the command line and what each subcommand does.
@@ -14,6 +15,7 @@
 pub mod bench;
 pub mod cli;
 pub mod commands;
+pub mod data;
 pub mod doctor;
 pub mod geometry;
 pub mod pipeline_file;

@@ -1,5 +1,6 @@
 //! What each `mmsim` subcommand does. `main` parses the command line and calls [`run`].
 
+mod data;
 mod runtime;
 
 use std::process::ExitCode;
@@ -17,6 +18,9 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
         Command::Stop(args) => runtime::stop(args),
         Command::Swap(args) => runtime::swap(args),
         Command::Doctor(args) => crate::doctor::run(args),
+        Command::Synth(args) => data::synth(args),
+        Command::Prepare(args) => data::prepare(args),
+        Command::Inspect(args) => data::inspect(args),
         Command::Service(args) => runtime::service(args),
         Command::Bench(BenchCommand::Transport(args)) => crate::bench::transport::run(args),
         Command::Bench(BenchCommand::TransportPeer(args)) => crate::bench::transport::peer(args),

@@ -1,0 +1,127 @@
+//! `synth`, `prepare` and `inspect`.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{Result, bail};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::cli::{InspectArgs, PrepareArgs, SynthArgs};
+use crate::data::{self, clips::SplitRule, prepare::Source};
+
+pub fn bar(len: u64, what: &str) -> ProgressBar {
+    let pb = ProgressBar::new(len);
+    pb.set_style(
+        ProgressStyle::with_template("{msg:>24} [{bar:32}] {pos}/{len} {elapsed_precise} eta {eta}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    pb.set_message(what.to_string());
+    pb
+}
+
+pub fn synth(args: SynthArgs) -> Result<ExitCode> {
+    if args.minutes <= 0.0 || args.subjects == 0 {
+        bail!("`--minutes` and `--subjects` must be positive");
+    }
+    let pb = bar(args.subjects as u64, "subjects");
+    let frames = bar((args.minutes * 60.0 * data::synth::VIDEO_FPS) as u64, "frames");
+    let files = data::synth::synth(&args.out, args.subjects, args.minutes, args.seed, |_, i, _| {
+        frames.set_position(i as u64);
+        if i == 0 {
+            pb.inc(1);
+        }
+    })?;
+    frames.finish_and_clear();
+    pb.finish_and_clear();
+    for f in &files {
+        println!("{}  {}", f.hdf5.display(), f.video.display());
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// The recordings of `--dir`, or of the `--recording`/`--video` pairs.
+fn sources(args: &PrepareArgs) -> Result<Vec<Source>> {
+    let mut pairs: Vec<(PathBuf, PathBuf)> = Vec::new();
+    if let Some(dir) = &args.dir {
+        let mut found: Vec<PathBuf> = std::fs::read_dir(dir)?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|e| e == "hdf5"))
+            .collect();
+        found.sort();
+        for r in found {
+            let v = data::synth::video_path_for(&r);
+            if !v.exists() {
+                bail!("`{}` has no video beside it; expected `{}`", r.display(), v.display());
+            }
+            pairs.push((r, v));
+        }
+    }
+    if args.recording.len() != args.video.len() {
+        bail!(
+            "{} `--recording` but {} `--video`; give one video per recording",
+            args.recording.len(),
+            args.video.len()
+        );
+    }
+    pairs.extend(args.recording.iter().cloned().zip(args.video.iter().cloned()));
+    if pairs.is_empty() {
+        bail!("nothing to prepare; give `--recording FILE.hdf5 --video FILE.mp4` or `--dir DIR`");
+    }
+    pairs
+        .into_iter()
+        .map(|(recording, video)| {
+            let subject = data::prepare::subject_from_name(&recording).ok_or_else(|| {
+                anyhow::anyhow!("cannot tell the subject of `{}`; expected `S<number>` in its name, as ActionSense names files", recording.display())
+            })?;
+            Ok(Source { recording, video, subject })
+        })
+        .collect()
+}
+
+pub fn prepare(args: PrepareArgs) -> Result<ExitCode> {
+    let sources = sources(&args)?;
+    let opts = data::prepare::Options {
+        size: args.size,
+        fps: args.fps,
+        history: args.history,
+        horizon: args.horizon,
+        stride: args.stride,
+        split: SplitRule {
+            test_subjects: args.test_subjects.clone(),
+            val_subjects: args.val_subjects.clone(),
+        },
+    };
+    if opts.size < 8 || opts.fps <= 0.0 || opts.history == 0 || opts.horizon == 0 || opts.stride == 0 {
+        bail!("`--size` must be at least 8 and `--fps`, `--history`, `--horizon`, `--stride` positive");
+    }
+    let pb = bar(1, "");
+    let summary = data::prepare::prepare(&sources, &args.out, &opts, |name, i, n| {
+        pb.set_length(n as u64);
+        pb.set_position(i as u64);
+        pb.set_message(name.to_string());
+    })?;
+    pb.finish_and_clear();
+    let mods: Vec<_> = summary.modalities.iter().map(|m| m.name()).collect();
+    println!(
+        "{}: {} clips {:?}; modalities {}",
+        args.out.display(),
+        summary.clips,
+        summary.per_split,
+        mods.join(", ")
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+pub fn inspect(args: InspectArgs) -> Result<ExitCode> {
+    match data::inspect::inspect(&args.file) {
+        Ok(report) => {
+            print!("{report}");
+            Ok(ExitCode::SUCCESS)
+        }
+        Err(e) => {
+            eprintln!("error: {e}");
+            Ok(ExitCode::FAILURE)
+        }
+    }
+}
