@@ -1,0 +1,318 @@
+//! The heavy operations every part of the model runs through: dense layers, 3x3 and temporal
+//! convolutions, attention. Each takes a [`Compute`] setting: weights stay f32 (the master
+//! copies the optimizer updates), and with `Compute::Bf16` the operands are cast to bf16 for the
+//! matrix work and the result back to f32, because burn 0.21 has no autocast.
+//!
+//! Convolutions have two implementations with the same parameters, so a checkpoint serves
+//! both: burn's `conv2d` ([`ConvMode::Native`], fastest on the CPU backend) and an im2col
+//! through one large matrix product ([`ConvMode::Gemm`]: the nine shifted views of the padded
+//! input concatenated on channels, multiplied by the `[O, 9C]` weight), which takes burn's much
+//! faster matmul path on the GPU.
+
+use burn::module::{Param, ParamId};
+use burn::nn::Initializer;
+use burn::prelude::*;
+use burn::tensor::{DType, FloatDType};
+use serde::{Deserialize, Serialize};
+
+/// Precision of the matrix work.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Compute {
+    #[default]
+    F32,
+    Bf16,
+}
+
+impl Compute {
+    /// Casts an operand to the compute dtype.
+    pub fn cast<B: Backend, const D: usize>(self, x: Tensor<B, D>) -> Tensor<B, D> {
+        match self {
+            Compute::F32 => x,
+            Compute::Bf16 if x.dtype() == DType::BF16 => x,
+            Compute::Bf16 => x.cast(FloatDType::BF16),
+        }
+    }
+
+    /// Casts a result back to f32.
+    pub fn output<B: Backend, const D: usize>(self, x: Tensor<B, D>) -> Tensor<B, D> {
+        match self {
+            Compute::F32 => x,
+            Compute::Bf16 => x.cast(FloatDType::F32),
+        }
+    }
+}
+
+/// How 3x3 convolutions are computed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ConvMode {
+    #[default]
+    Native,
+    Gemm,
+}
+
+/// Parameters of a [`Dense`] layer.
+pub fn dense_params(d_in: usize, d_out: usize, bias: bool) -> usize {
+    d_in * d_out + if bias { d_out } else { 0 }
+}
+
+/// Parameters of a [`Conv2d`] layer.
+pub fn conv_params(c_in: usize, c_out: usize, kernel: usize) -> usize {
+    c_out * c_in * kernel * kernel + c_out
+}
+
+/// Parameters of a [`TemporalConv`] layer.
+pub fn temporal_conv_params(c_in: usize, c_out: usize) -> usize {
+    c_out * c_in * 3 + c_out
+}
+
+fn uniform_init<B: Backend, const D: usize>(shape: [usize; D], fan_in: usize, device: &B::Device) -> Param<Tensor<B, D>> {
+    // PyTorch's default for linear and conv layers: U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
+    let bound = 1.0 / (fan_in as f64).sqrt();
+    Initializer::Uniform { min: -bound, max: bound }.init(shape, device)
+}
+
+/// `y = x W + b`, over the last dimension.
+#[derive(Module, Debug)]
+pub struct Dense<B: Backend> {
+    /// `[d_in, d_out]`.
+    pub weight: Param<Tensor<B, 2>>,
+    pub bias: Option<Param<Tensor<B, 1>>>,
+    pub compute: Compute,
+}
+
+impl<B: Backend> Dense<B> {
+    pub fn new(d_in: usize, d_out: usize, bias: bool, device: &B::Device) -> Self {
+        Self {
+            weight: uniform_init([d_in, d_out], d_in, device),
+            bias: bias.then(|| uniform_init([d_out], d_in, device)),
+            compute: Compute::F32,
+        }
+    }
+
+    /// A layer whose output starts at zero (residual branches that begin as the identity).
+    pub fn zeros(d_in: usize, d_out: usize, device: &B::Device) -> Self {
+        Self {
+            weight: Initializer::Zeros.init([d_in, d_out], device),
+            bias: Some(Initializer::Zeros.init([d_out], device)),
+            compute: Compute::F32,
+        }
+    }
+
+    pub fn with_compute(mut self, c: Compute) -> Self {
+        self.compute = c;
+        self
+    }
+
+    /// # Shapes
+    /// - `x`: `[..., d_in]` → `[..., d_out]`
+    pub fn forward<const D: usize>(&self, x: Tensor<B, D>) -> Tensor<B, D> {
+        let dims = x.dims();
+        let d_in = dims[D - 1];
+        let rows = x.shape().num_elements() / d_in;
+        let w = self.compute.cast(self.weight.val());
+        let y = self.compute.cast(x.reshape([rows, d_in])).matmul(w);
+        let mut y = self.compute.output(y);
+        if let Some(b) = &self.bias {
+            y = y + b.val().unsqueeze();
+        }
+        let mut out = dims;
+        out[D - 1] = y.dims()[1];
+        y.reshape(out)
+    }
+}
+
+/// A 2D convolution with a square kernel (3x3 or 1x1), stride 1 or 2, same padding.
+#[derive(Module, Debug)]
+pub struct Conv2d<B: Backend> {
+    /// `[out, in, k, k]`, PyTorch's layout.
+    pub weight: Param<Tensor<B, 4>>,
+    pub bias: Param<Tensor<B, 1>>,
+    pub kernel: usize,
+    pub stride: usize,
+    pub mode: ConvMode,
+    pub compute: Compute,
+}
+
+impl<B: Backend> Conv2d<B> {
+    pub fn new(c_in: usize, c_out: usize, kernel: usize, stride: usize, device: &B::Device) -> Self {
+        assert!(kernel == 1 || kernel == 3, "only 1x1 and 3x3 kernels are used, got {kernel}");
+        assert!(stride == 1 || stride == 2, "stride must be 1 or 2, got {stride}");
+        let fan_in = c_in * kernel * kernel;
+        Self {
+            weight: uniform_init([c_out, c_in, kernel, kernel], fan_in, device),
+            bias: uniform_init([c_out], fan_in, device),
+            kernel,
+            stride,
+            mode: ConvMode::Native,
+            compute: Compute::F32,
+        }
+    }
+
+    /// Zero weights and bias: the layer starts by outputting zero.
+    pub fn zeroed(mut self) -> Self {
+        let (id_w, id_b) = (self.weight.id, self.bias.id);
+        let [o, i, k, _] = self.weight.dims();
+        let device = self.bias.device();
+        self.weight = Param::initialized(id_w, Tensor::zeros([o, i, k, k], &device));
+        self.bias = Param::initialized(id_b, Tensor::zeros([o], &device));
+        self
+    }
+
+    pub fn with_mode(mut self, mode: ConvMode, compute: Compute) -> Self {
+        self.mode = mode;
+        self.compute = compute;
+        self
+    }
+
+    /// # Shapes
+    /// - `x`: `[N, C, H, W]` → `[N, O, H / stride, W / stride]`
+    pub fn forward(&self, x: Tensor<B, 4>) -> Tensor<B, 4> {
+        let y = match self.mode {
+            ConvMode::Native => {
+                let pad = self.kernel / 2;
+                let options = burn::tensor::ops::ConvOptions::new([self.stride; 2], [pad; 2], [1, 1], 1);
+                let y = burn::tensor::module::conv2d(
+                    self.compute.cast(x),
+                    self.compute.cast(self.weight.val()),
+                    None,
+                    options,
+                );
+                self.compute.output(y)
+            }
+            ConvMode::Gemm => self.forward_gemm(x),
+        };
+        let o = self.bias.dims()[0];
+        y + self.bias.val().reshape([1, o, 1, 1])
+    }
+
+    fn forward_gemm(&self, x: Tensor<B, 4>) -> Tensor<B, 4> {
+        let [n, c, h, w] = x.dims();
+        let [o, _, k, _] = self.weight.dims();
+        let s = self.stride;
+        let (ho, wo) = (h.div_ceil(s), w.div_ceil(s));
+        let x = self.compute.cast(x);
+        let cols = if k == 1 {
+            if s == 1 { x } else { x.slice(s![.., .., 0..h;2, 0..w;2]) }
+        } else {
+            let xp = x.pad([(1, 1), (1, 1)], burn::tensor::ops::PadMode::Constant(0.0));
+            let mut views = Vec::with_capacity(9);
+            for dy in 0..3 {
+                for dx in 0..3 {
+                    let v = xp.clone().slice(s![.., .., dy..dy + h, dx..dx + w]);
+                    views.push(if s == 1 { v } else { v.slice(s![.., .., 0..h;2, 0..w;2]) });
+                }
+            }
+            Tensor::cat(views, 1)
+        };
+        // [N, 9C, H*W] by the [O, 9C] weight, with (dy, dx) outer and channels inner.
+        let weight = self.weight.val().permute([0, 2, 3, 1]).reshape([1, o, k * k * c]);
+        let y = self.compute.cast(weight).matmul(cols.reshape([n, k * k * c, ho * wo]));
+        self.compute.output(y).reshape([n, o, ho, wo])
+    }
+}
+
+/// A 1D convolution over frames (kernel 3, same padding), applied at every pixel.
+#[derive(Module, Debug)]
+pub struct TemporalConv<B: Backend> {
+    /// `[out, in, 3]`.
+    pub weight: Param<Tensor<B, 3>>,
+    pub bias: Param<Tensor<B, 1>>,
+    pub compute: Compute,
+}
+
+impl<B: Backend> TemporalConv<B> {
+    pub fn new(c_in: usize, c_out: usize, zero: bool, device: &B::Device) -> Self {
+        let (weight, bias) = if zero {
+            (Initializer::Zeros.init([c_out, c_in, 3], device), Initializer::Zeros.init([c_out], device))
+        } else {
+            (uniform_init([c_out, c_in, 3], c_in * 3, device), uniform_init([c_out], c_in * 3, device))
+        };
+        Self { weight, bias, compute: Compute::F32 }
+    }
+
+    /// # Shapes
+    /// - `x`: `[B, T, C, H, W]` → `[B, T, O, H, W]`
+    pub fn forward(&self, x: Tensor<B, 5>) -> Tensor<B, 5> {
+        let [b, t, c, h, w] = x.dims();
+        let o = self.bias.dims()[0];
+        // Three shifted copies in time, then one product over (shift, channel).
+        let xc = self.compute.cast(x);
+        let xp = xc.pad([(1, 1), (0, 0), (0, 0), (0, 0)], burn::tensor::ops::PadMode::Constant(0.0));
+        let views: Vec<_> = (0..3).map(|k| xp.clone().slice(s![.., k..k + t, .., .., ..])).collect();
+        // [B, T, 3, C, HW] → [B*T, 3C, HW]
+        let cols = Tensor::stack::<6>(views, 2).reshape([b * t, 3 * c, h * w]);
+        let weight = self.weight.val().permute([0, 2, 1]).reshape([1, o, 3 * c]);
+        let y = self.compute.cast(weight).matmul(cols);
+        let y = self.compute.output(y).reshape([b, t, o, h, w]);
+        y + self.bias.val().reshape([1, 1, o, 1, 1])
+    }
+}
+
+/// Replaces a parameter's value while keeping its id (for loading and EMA).
+pub fn param_like<B: Backend, const D: usize>(id: ParamId, value: Tensor<B, D>) -> Param<Tensor<B, D>> {
+    Param::initialized(id, value)
+}
+
+/// Multi-head scaled dot-product attention over `[N, L, C]` token sets.
+///
+/// # Shapes
+/// - `q`: `[N, Lq, C]`, `k`, `v`: `[N, Lk, C]` → `[N, Lq, C]`
+pub fn attention<B: Backend>(q: Tensor<B, 3>, k: Tensor<B, 3>, v: Tensor<B, 3>, heads: usize, compute: Compute) -> Tensor<B, 3> {
+    let [n, lq, c] = q.dims();
+    let lk = k.dims()[1];
+    let dh = c / heads;
+    let split = |x: Tensor<B, 3>, l: usize| compute.cast(x.reshape([n, l, heads, dh]).swap_dims(1, 2));
+    let out = burn::tensor::module::attention(
+        split(q, lq),
+        split(k, lk),
+        split(v, lk),
+        None,
+        None,
+        burn::tensor::ops::AttentionModuleOptions::default(),
+    );
+    compute.output(out).swap_dims(1, 2).reshape([n, lq, c])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::TestBackend;
+    use burn::tensor::Distribution;
+
+    #[test]
+    fn gemm_convolution_equals_burns_conv2d() {
+        let device = Default::default();
+        for (k, s) in [(3, 1), (3, 2), (1, 1), (1, 2)] {
+            let conv = Conv2d::<TestBackend>::new(5, 7, k, s, &device);
+            let x = Tensor::<TestBackend, 4>::random([2, 5, 8, 6], Distribution::Normal(0.0, 1.0), &device);
+            let native = conv.forward(x.clone());
+            let gemm = Conv2d { mode: ConvMode::Gemm, ..conv }.forward(x);
+            assert_eq!(native.dims(), gemm.dims(), "k={k} s={s}");
+            let err = (native - gemm).abs().max().into_scalar();
+            assert!(err < 1e-4, "k={k} s={s}: max difference {err}");
+        }
+    }
+
+    #[test]
+    fn temporal_conv_is_a_convolution_over_frames() {
+        let device = Default::default();
+        let conv = TemporalConv::<TestBackend>::new(3, 2, false, &device);
+        let x = Tensor::<TestBackend, 5>::random([1, 4, 3, 2, 2], Distribution::Normal(0.0, 1.0), &device);
+        let y = conv.forward(x.clone());
+        // Frame 1, pixel (0, 1), output channel 1, by hand: sum over k of W[1, c, k] x[t - 1 + k].
+        let w = conv.weight.val().into_data().to_vec::<f32>().unwrap();
+        let b = conv.bias.val().into_data().to_vec::<f32>().unwrap();
+        let xs = x.into_data().to_vec::<f32>().unwrap();
+        let at = |t: usize, c: usize| xs[((t * 3 + c) * 2) * 2 + 1];
+        let mut want = b[1];
+        for k in 0..3 {
+            for c in 0..3 {
+                want += w[(3 + c) * 3 + k] * at(k, c);
+            }
+        }
+        let got = y.slice(s![0, 1, 1, 0, 1]).into_scalar();
+        assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+    }
+}

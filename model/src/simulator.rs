@@ -1,0 +1,255 @@
+//! The whole simulator: experts and projections per modality, anchoring, fusion, interaction,
+//! the frozen frame encoder and the video UNet, with the training loss (§2.3) and sampling.
+//!
+//! Time runs over the clip's `T = history + horizon` frames. Frame `t < history` is context.
+//! Condition tokens are the interaction features `y'_t` of the last `action_history` context
+//! frames and of every predicted frame; predicted frame `k` attends to the history tokens and
+//! its own token.
+
+use burn::prelude::*;
+use burn::tensor::activation::log_softmax;
+
+use crate::anchor::{anchor, channel_attention};
+use crate::config::{FeatureLearning, SimulatorConfig};
+use crate::diffusion::{Noise, SamplerConfig, Schedule, q_sample, sample};
+use crate::expert::{ModalityEncoder, modality_encoder_params, ssl_loss};
+use crate::frame_encoder::FrameEncoder;
+use crate::fusion::{Fusion, fusion_params};
+use crate::interaction::{InteractionKind, interact, norm_loss};
+use crate::video::unet::UNet3d;
+
+#[derive(Module, Debug)]
+pub struct Simulator<B: Backend> {
+    /// One per modality, in the order of `config.modalities`.
+    pub encoders: Vec<ModalityEncoder<B>>,
+    pub fusion: Fusion<B>,
+    pub frame_encoder: FrameEncoder<B>,
+    pub unet: UNet3d<B>,
+    #[module(skip)]
+    pub config: SimulatorConfig,
+}
+
+impl SimulatorConfig {
+    pub fn init<B: Backend>(&self, device: &B::Device) -> Simulator<B> {
+        if let Err(e) = self.check() {
+            panic!("{e}");
+        }
+        Simulator {
+            encoders: self.modalities.iter().map(|m| ModalityEncoder::new(*m, &self.expert, self.feature_dim, device)).collect(),
+            fusion: Fusion::new(self.fusion, self.modalities.len(), self.feature_dim, device),
+            frame_encoder: self.frame_encoder.init(device),
+            unet: self.unet.init(device),
+            config: self.clone(),
+        }
+    }
+
+    /// Parameters per part, counted without allocating: (experts, fusion, frame encoder, UNet).
+    pub fn param_counts(&self) -> [usize; 4] {
+        [
+            self.modalities.iter().map(|m| modality_encoder_params(*m, &self.expert, self.feature_dim)).sum(),
+            fusion_params(self.fusion, self.modalities.len(), self.feature_dim),
+            self.frame_encoder.param_count(),
+            self.unet.param_count(),
+        ]
+    }
+}
+
+/// A training or evaluation batch.
+pub struct Batch<B: Backend> {
+    /// `[B, T, 3, H, W]` in [-1, 1].
+    pub frames: Tensor<B, 5>,
+    /// Normalized signals `[B, T, D_m]`, in the order of `config.modalities`.
+    pub signals: Vec<Tensor<B, 3>>,
+    /// `[B, M]`: which modalities are present.
+    pub present: Tensor<B, 2, Bool>,
+}
+
+/// The loss and its parts.
+pub struct Losses<B: Backend> {
+    pub total: Tensor<B, 1>,
+    pub vdm: Tensor<B, 1>,
+    pub ssl: Tensor<B, 1>,
+    pub norm: Tensor<B, 1>,
+    pub align: Tensor<B, 1>,
+}
+
+/// What fusion hands to the sampler.
+pub struct Conditioning<B: Backend> {
+    /// `[B, action_history + horizon, d]`.
+    pub tokens: Tensor<B, 3>,
+    /// The fused feature before interaction, `[B, T, d]`.
+    pub fused: Tensor<B, 3>,
+    /// `y'_t` for every frame, `[B, T, d]`.
+    pub interaction: Tensor<B, 3>,
+}
+
+impl<B: Backend> Simulator<B> {
+    /// Encodes modality `index` for every frame.
+    ///
+    /// # Shapes
+    /// - `signal`: `[B, T, D_m]` → projected `[B, T, d]`, reconstruction `[B·T, D_m]`
+    pub fn encode(&self, index: usize, signal: Tensor<B, 3>) -> (Tensor<B, 3>, Option<Tensor<B, 2>>) {
+        let [b, t, dm] = signal.dims();
+        let out = self.encoders[index].forward(signal.reshape([b * t, dm]));
+        let d = self.config.feature_dim;
+        (out.projected.reshape([b, t, d]), out.reconstruction)
+    }
+
+    /// `z_x` of frames from the frozen frame encoder.
+    ///
+    /// # Shapes
+    /// - `frames`: `[B, T, 3, H, W]` → `[B, T, d]`
+    pub fn frame_features(&self, frames: Tensor<B, 5>) -> Tensor<B, 3> {
+        let [b, t, c, h, w] = frames.dims();
+        let z = self.frame_encoder.encode(frames.reshape([b * t, c, h, w])).detach();
+        z.reshape([b, t, self.config.feature_dim])
+    }
+
+    /// Anchoring, fusion and interaction.
+    ///
+    /// # Shapes
+    /// - `features`: `[B, T, M, d]` projected modality features
+    /// - `present`: `[B, M]`
+    /// - `history`: `[B, history, d]`, `z_x` of the context frames
+    pub fn condition(&self, features: Tensor<B, 4>, present: Tensor<B, 2, Bool>, history: Tensor<B, 3>) -> Conditioning<B> {
+        let c = &self.config;
+        let [b, t, m, d] = features.dims();
+        let h = c.history;
+        // The anchor averages the context frames the video model sees.
+        let seen = history.clone().slice(s![.., h - c.context_frames..h, ..]);
+        let anchor = anchor(seen);
+        let z = if c.channel_attention {
+            channel_attention(anchor.clone(), features.reshape([b, t * m, d])).reshape([b, t, m, d])
+        } else {
+            features
+        };
+        let fused = self.fusion.forward(z, present);
+        // Context tokens meet their own frame; predicted tokens meet the anchor.
+        let normals = Tensor::cat(vec![history, anchor.reshape([b, 1, d]).expand([b, t - h, d])], 1);
+        let interaction = interact(c.interaction, fused.clone(), normals);
+        let tokens = interaction.clone().slice(s![.., h - c.action_history..t, ..]);
+        Conditioning { tokens, fused, interaction }
+    }
+
+    /// The tokens each predicted frame attends to: the history tokens and its own.
+    ///
+    /// # Shapes
+    /// - `tokens`: `[B, h_a + F, d]` → `[B, F, h_a + 1, d]`
+    pub fn tokens_per_frame(&self, tokens: Tensor<B, 3>) -> Tensor<B, 4> {
+        let [b, _, d] = tokens.dims();
+        let (ha, f) = (self.config.action_history, self.config.horizon);
+        let own = tokens.clone().slice(s![.., ha..ha + f, ..]).reshape([b, f, 1, d]);
+        if ha == 0 {
+            return own;
+        }
+        let hist = tokens.slice(s![.., 0..ha, ..]).reshape([b, 1, ha, d]).expand([b, f, ha, d]);
+        Tensor::cat(vec![hist, own], 2)
+    }
+
+    /// The context frames the video model sees: the last `context_frames` of the history.
+    fn seen_context(&self, context: Tensor<B, 5>) -> Tensor<B, 5> {
+        let h = context.dims()[1];
+        context.slice(s![.., h - self.config.context_frames..h, .., .., ..])
+    }
+
+    /// One denoising step's v-prediction.
+    ///
+    /// # Shapes
+    /// - `noisy`: `[B, F, 3, H, W]`, `context`: `[B, history, 3, H, W]`, `tokens`: `[B, h_a + F, d]`
+    pub fn denoise(&self, noisy: Tensor<B, 5>, context: Tensor<B, 5>, t: &[i64], tokens: Tensor<B, 3>) -> Tensor<B, 5> {
+        let device = noisy.device();
+        let tv: Vec<f32> = t.iter().map(|&x| x as f32).collect();
+        let t = Tensor::<B, 1>::from_floats(tv.as_slice(), &device);
+        self.unet.forward(noisy, self.seen_context(context), t, self.tokens_per_frame(tokens))
+    }
+
+    /// `L = λ1 L_VDM + λ2 L_SSL + λ3 L_NORM`, plus a baseline's alignment loss (§2.3).
+    pub fn loss(&self, batch: &Batch<B>, schedule: &Schedule, noise: &mut Noise) -> Losses<B> {
+        let c = &self.config;
+        let device = batch.frames.device();
+        let [b, t, _, hh, ww] = batch.frames.dims();
+        let h = c.history;
+        let z_x = self.frame_features(batch.frames.clone());
+
+        let mut projected = Vec::with_capacity(c.modalities.len());
+        let mut ssl = Tensor::<B, 1>::zeros([1], &device);
+        let mut decoders = 0;
+        for (i, signal) in batch.signals.iter().enumerate() {
+            let (p, rec) = self.encode(i, signal.clone());
+            if let Some(rec) = rec {
+                let [_, _, dm] = signal.dims();
+                ssl = ssl + ssl_loss(rec, signal.clone().reshape([b * t, dm]));
+                decoders += 1;
+            }
+            projected.push(p);
+        }
+        let ssl = ssl / decoders.max(1) as f32;
+        let features = Tensor::stack::<4>(projected.clone(), 2);
+        let cond = self.condition(features, batch.present.clone(), z_x.clone().slice(s![.., 0..h, ..]));
+
+        // L_NORM on every frame with a predecessor.
+        let norm = if c.interaction == InteractionKind::None {
+            Tensor::zeros([1], &device)
+        } else {
+            let delta = z_x.clone().slice(s![.., 1..t, ..]) - z_x.clone().slice(s![.., 0..t - 1, ..]);
+            norm_loss(cond.interaction.clone().slice(s![.., 1..t, ..]), delta)
+        };
+
+        let align = match c.feature_learning {
+            FeatureLearning::Paper => Tensor::zeros([1], &device),
+            FeatureLearning::ImageBind => {
+                let losses: Vec<_> = projected.iter().map(|p| info_nce(p.clone(), z_x.clone(), 0.07)).collect();
+                Tensor::cat(losses, 0).mean()
+            }
+            FeatureLearning::Mutex => (cond.fused.clone().slice(s![.., h..t, ..]) - z_x.clone().slice(s![.., h..t, ..])).square().mean(),
+        };
+
+        // L_VDM: v-prediction with min-SNR weights, uniform timesteps.
+        let x0 = batch.frames.clone().slice(s![.., h..t, .., .., ..]);
+        let context = batch.frames.clone().slice(s![.., 0..h, .., .., ..]);
+        let ts = noise.timesteps(b, schedule.len());
+        let eps = noise.normal::<B, 5>([b, t - h, 3, hh, ww], &device);
+        let (x_t, v) = q_sample(schedule, x0, eps, &ts);
+        let pred = self.denoise(x_t, context, &ts, cond.tokens);
+        let weights: Vec<f32> = ts.iter().map(|&t| schedule.min_snr_weight(t, c.diffusion.min_snr_gamma) as f32).collect();
+        let weights = Tensor::<B, 1>::from_floats(weights.as_slice(), &device);
+        let per_sample = (pred - v).square().reshape([b, (t - h) * 3 * hh * ww]).mean_dim(1).reshape([b]);
+        let vdm = (per_sample * weights).mean();
+
+        let w = &c.loss;
+        let total = vdm.clone() * w.vdm as f32 + ssl.clone() * w.ssl as f32 + norm.clone() * w.norm as f32 + align.clone() * w.align as f32;
+        Losses { total, vdm, ssl, norm, align }
+    }
+
+    /// Samples the predicted frames of a clip.
+    ///
+    /// # Shapes
+    /// - `context`: `[B, history, 3, H, W]` in [-1, 1], `tokens`: `[B, h_a + F, d]`
+    /// - output: `[B, F, 3, H, W]` in [-1, 1]
+    pub fn sample(&self, context: Tensor<B, 5>, tokens: Tensor<B, 3>, schedule: &Schedule, cfg: SamplerConfig, noise: &mut Noise) -> Tensor<B, 5> {
+        let [b, _, _, h, w] = context.dims();
+        let device = context.device();
+        let f = self.config.horizon;
+        sample(schedule, cfg, [b, f, 3, h, w], noise, &device, |x, t| self.denoise(x, context.clone(), &vec![t; b], tokens.clone()))
+    }
+}
+
+/// InfoNCE between action features and frame features of the same frame (in-batch negatives),
+/// the ImageBind-style alignment of Table 2.
+///
+/// # Shapes
+/// - `a`, `z`: `[B, T, d]` → `[1]`
+pub fn info_nce<B: Backend>(a: Tensor<B, 3>, z: Tensor<B, 3>, temperature: f32) -> Tensor<B, 1> {
+    let [b, t, d] = a.dims();
+    let n = b * t;
+    let unit = |x: Tensor<B, 3>| {
+        let x = x.reshape([n, d]);
+        x.clone() / x.square().sum_dim(1).sqrt().clamp_min(1e-6)
+    };
+    let logits = unit(a).matmul(unit(z).transpose()) / temperature;
+    let device = logits.device();
+    let eye = Tensor::<B, 2>::eye(n, &device);
+    let forward = -(log_softmax(logits.clone(), 1) * eye.clone()).sum_dim(1).mean();
+    let backward = -(log_softmax(logits.transpose(), 1) * eye).sum_dim(1).mean();
+    (forward + backward) / 2.0
+}
