@@ -74,7 +74,10 @@ pub enum CheckpointError {
 }
 
 /// Writes `module` to `path` (through a temporary file, so a crash leaves the old file whole).
-pub fn save_module<B: Backend, M: Module<B> + ModuleSnapshot<B>>(module: &M, path: &Path) -> Result<(), CheckpointError> {
+pub fn save_module<B: Backend, M: Module<B> + ModuleSnapshot<B>>(
+    module: &M,
+    path: &Path,
+) -> Result<(), CheckpointError> {
     let tmp = path.with_extension("safetensors.tmp");
     let mut store = SafetensorsStore::from_file(&tmp).overwrite(true);
     module
@@ -84,7 +87,10 @@ pub fn save_module<B: Backend, M: Module<B> + ModuleSnapshot<B>>(module: &M, pat
 }
 
 /// Loads `path` into `module`, after checking every tensor against it.
-pub fn load_module<B: Backend, M: Module<B> + ModuleSnapshot<B>>(mut module: M, path: &Path) -> Result<M, CheckpointError> {
+pub fn load_module<B: Backend, M: Module<B> + ModuleSnapshot<B>>(
+    mut module: M,
+    path: &Path,
+) -> Result<M, CheckpointError> {
     let bytes = std::fs::read(path).map_err(|source| CheckpointError::Io { file: path.into(), source })?;
     {
         let file = safetensors::SafeTensors::deserialize(&bytes)
@@ -93,17 +99,32 @@ pub fn load_module<B: Backend, M: Module<B> + ModuleSnapshot<B>>(mut module: M, 
             module.collect(None, None, false).iter().map(|s| (s.full_path(), s.shape.to_vec())).collect();
         expected.sort();
         for (name, shape) in &expected {
-            let t = file.tensor(name).map_err(|_| CheckpointError::Missing { file: path.into(), tensor: name.to_string(), expected: shape.clone() })?;
+            let t = file.tensor(name).map_err(|_| CheckpointError::Missing {
+                file: path.into(),
+                tensor: name.to_string(),
+                expected: shape.clone(),
+            })?;
             if t.shape() != shape.as_slice() {
-                return Err(CheckpointError::Shape { file: path.into(), tensor: name.to_string(), found: t.shape().to_vec(), expected: shape.clone() });
+                return Err(CheckpointError::Shape {
+                    file: path.into(),
+                    tensor: name.to_string(),
+                    found: t.shape().to_vec(),
+                    expected: shape.clone(),
+                });
             }
             if t.dtype() != safetensors::Dtype::F32 {
-                return Err(CheckpointError::DType { file: path.into(), tensor: name.to_string(), found: format!("{:?}", t.dtype()) });
+                return Err(CheckpointError::DType {
+                    file: path.into(),
+                    tensor: name.to_string(),
+                    found: format!("{:?}", t.dtype()),
+                });
             }
         }
         let mut names: Vec<String> = file.names().into_iter().map(String::from).collect();
         names.sort();
-        if let Some(extra) = names.iter().find(|n| expected.binary_search_by(|(e, _)| e.as_str().cmp(n)).is_err()) {
+        if let Some(extra) =
+            names.iter().find(|n| expected.binary_search_by(|(e, _)| e.as_str().cmp(n)).is_err())
+        {
             return Err(CheckpointError::Unexpected { file: path.into(), tensor: extra.clone() });
         }
     }
@@ -122,8 +143,10 @@ pub fn save_config(cfg: &SimulatorConfig, dir: &Path) -> Result<(), CheckpointEr
 
 pub fn load_config(dir: &Path) -> Result<SimulatorConfig, CheckpointError> {
     let file = dir.join(CONFIG_FILE);
-    let text = std::fs::read_to_string(&file).map_err(|source| CheckpointError::Io { file: file.clone(), source })?;
-    let cfg: SimulatorConfig = serde_json::from_str(&text).map_err(|e| CheckpointError::Config { file: file.clone(), cause: e.to_string() })?;
+    let text = std::fs::read_to_string(&file)
+        .map_err(|source| CheckpointError::Io { file: file.clone(), source })?;
+    let cfg: SimulatorConfig = serde_json::from_str(&text)
+        .map_err(|e| CheckpointError::Config { file: file.clone(), cause: e.to_string() })?;
     cfg.check().map_err(|e| CheckpointError::Config { file, cause: e.to_string() })?;
     Ok(cfg)
 }
@@ -189,11 +212,24 @@ mod tests {
     fn outputs(sim: &Simulator<TestBackend>) -> Vec<f32> {
         let d = Default::default();
         let c = &sim.config;
-        let x = Tensor::<TestBackend, 2>::random([3, c.modalities[0].frame_dim()], Distribution::Normal(0.0, 1.0), &d);
+        let x = Tensor::<TestBackend, 2>::random(
+            [3, c.modalities[0].frame_dim()],
+            Distribution::Normal(0.0, 1.0),
+            &d,
+        );
         let enc = sim.encoders[0].forward(x).projected;
-        let frames = Tensor::<TestBackend, 4>::random([2, 3, c.image_size, c.image_size], Distribution::Normal(0.0, 1.0), &d);
+        let frames = Tensor::<TestBackend, 4>::random(
+            [2, 3, c.image_size, c.image_size],
+            Distribution::Normal(0.0, 1.0),
+            &d,
+        );
         let z = sim.frame_encoder.encode(frames);
-        enc.into_data().to_vec::<f32>().unwrap().into_iter().chain(z.into_data().to_vec::<f32>().unwrap()).collect()
+        enc.into_data()
+            .to_vec::<f32>()
+            .unwrap()
+            .into_iter()
+            .chain(z.into_data().to_vec::<f32>().unwrap())
+            .collect()
     }
 
     #[test]
@@ -239,11 +275,18 @@ mod tests {
         // An encoder file of another modality is missing this one's tensors.
         let emg = dir.path().join(Part::Encoder(Modality::Emg).file_name());
         std::fs::copy(dir.path().join(Part::Encoder(Modality::HandForce).file_name()), &emg).unwrap();
-        let e = Simulator::<TestBackend>::load_parts(dir.path(), &[Part::Encoder(Modality::Emg)], &Default::default())
-            .err()
-            .unwrap()
-            .to_string();
-        assert!(e.contains("encoder_emg.safetensors` has no tensor `decoder.Mlp.layers.0.linear.bias`"), "{e}");
+        let e = Simulator::<TestBackend>::load_parts(
+            dir.path(),
+            &[Part::Encoder(Modality::Emg)],
+            &Default::default(),
+        )
+        .err()
+        .unwrap()
+        .to_string();
+        assert!(
+            e.contains("encoder_emg.safetensors` has no tensor `decoder.Mlp.layers.0.linear.bias`"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -117,10 +117,16 @@ impl SimulatorConfig {
             return bad("`modalities` is empty; expected at least one".into());
         }
         if self.context_frames == 0 || self.context_frames > self.history {
-            return bad(format!("`context_frames` {} must be 1 to `history` ({})", self.context_frames, self.history));
+            return bad(format!(
+                "`context_frames` {} must be 1 to `history` ({})",
+                self.context_frames, self.history
+            ));
         }
         if self.action_history > self.history {
-            return bad(format!("`action_history` {} exceeds `history` ({})", self.action_history, self.history));
+            return bad(format!(
+                "`action_history` {} exceeds `history` ({})",
+                self.action_history, self.history
+            ));
         }
         let pairs = [
             ("unet.image_size", u.image_size, "image_size", self.image_size),

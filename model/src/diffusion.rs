@@ -30,7 +30,8 @@ impl Schedule {
     /// s = 0.008, with each `β_t` clipped at 0.999.
     pub fn cosine(timesteps: usize) -> Self {
         let s = 0.008;
-        let f = |t: f64| (((t / timesteps as f64) + s) / (1.0 + s) * std::f64::consts::FRAC_PI_2).cos().powi(2);
+        let f =
+            |t: f64| (((t / timesteps as f64) + s) / (1.0 + s) * std::f64::consts::FRAC_PI_2).cos().powi(2);
         let mut alphas_cumprod = Vec::with_capacity(timesteps);
         let mut prod = 1.0;
         for t in 0..timesteps {
@@ -72,7 +73,8 @@ impl Schedule {
         if steps <= 1 {
             return vec![self.len() as i64 - 1];
         }
-        let mut ts: Vec<i64> = (0..steps).map(|i| (last * (steps - 1 - i) as f64 / (steps - 1) as f64).round() as i64).collect();
+        let mut ts: Vec<i64> =
+            (0..steps).map(|i| (last * (steps - 1 - i) as f64 / (steps - 1) as f64).round() as i64).collect();
         ts.dedup();
         ts
     }
@@ -85,7 +87,12 @@ fn coef<B: Backend>(values: &[f64], device: &B::Device) -> Tensor<B, 5> {
 }
 
 /// `x_t = √ᾱ_t x_0 + √(1 − ᾱ_t) ε` and the v target `√ᾱ_t ε − √(1 − ᾱ_t) x_0`, per sample.
-pub fn q_sample<B: Backend>(schedule: &Schedule, x0: Tensor<B, 5>, eps: Tensor<B, 5>, t: &[i64]) -> (Tensor<B, 5>, Tensor<B, 5>) {
+pub fn q_sample<B: Backend>(
+    schedule: &Schedule,
+    x0: Tensor<B, 5>,
+    eps: Tensor<B, 5>,
+    t: &[i64],
+) -> (Tensor<B, 5>, Tensor<B, 5>) {
     let device = x0.device();
     let a: Vec<f64> = t.iter().map(|&t| schedule.alpha_bar(t).sqrt()).collect();
     let s: Vec<f64> = t.iter().map(|&t| (1.0 - schedule.alpha_bar(t)).sqrt()).collect();
@@ -116,7 +123,11 @@ impl Noise {
         Self { rng: ChaCha8Rng::seed_from_u64(seed) }
     }
 
-    pub fn normal<B: Backend, const D: usize>(&mut self, shape: [usize; D], device: &B::Device) -> Tensor<B, D> {
+    pub fn normal<B: Backend, const D: usize>(
+        &mut self,
+        shape: [usize; D],
+        device: &B::Device,
+    ) -> Tensor<B, D> {
         let n: usize = shape.iter().product();
         let v: Vec<f32> = (0..n).map(|_| StandardNormal.sample(&mut self.rng)).collect();
         Tensor::from_data(TensorData::new(v, shape), device)
@@ -140,7 +151,12 @@ pub struct SamplerConfig {
 
 /// The posterior `q(x_{t'} | x_t, x_0)` of one (respaced) DDPM step from `t` to `t' < t`:
 /// its mean and its standard deviation.
-pub fn ddpm_posterior<B: Backend>(x_t: Tensor<B, 5>, x0: Tensor<B, 5>, ab_t: f64, ab_prev: f64) -> (Tensor<B, 5>, f64) {
+pub fn ddpm_posterior<B: Backend>(
+    x_t: Tensor<B, 5>,
+    x0: Tensor<B, 5>,
+    ab_t: f64,
+    ab_prev: f64,
+) -> (Tensor<B, 5>, f64) {
     let alpha = ab_t / ab_prev;
     let beta = 1.0 - alpha;
     let c0 = ab_prev.sqrt() * beta / (1.0 - ab_t);
@@ -150,7 +166,13 @@ pub fn ddpm_posterior<B: Backend>(x_t: Tensor<B, 5>, x0: Tensor<B, 5>, ab_t: f64
 }
 
 /// One DDIM step: the deterministic part and the noise scale σ.
-pub fn ddim_step<B: Backend>(x_t: Tensor<B, 5>, x0: Tensor<B, 5>, ab_t: f64, ab_prev: f64, eta: f64) -> (Tensor<B, 5>, f64) {
+pub fn ddim_step<B: Backend>(
+    x_t: Tensor<B, 5>,
+    x0: Tensor<B, 5>,
+    ab_t: f64,
+    ab_prev: f64,
+    eta: f64,
+) -> (Tensor<B, 5>, f64) {
     let eps = predict_eps(x_t, x0.clone(), ab_t);
     let sigma = eta * ((1.0 - ab_prev) / (1.0 - ab_t)).sqrt() * (1.0 - ab_t / ab_prev).max(0.0).sqrt();
     let dir = (1.0 - ab_prev - sigma * sigma).max(0.0).sqrt();
@@ -182,7 +204,11 @@ pub fn sample<B: Backend>(
             }
             SamplerKind::Ddim => {
                 let (det, sigma) = ddim_step(x, x0, ab_t, ab_prev, cfg.eta);
-                if last || sigma == 0.0 { det } else { det + noise.normal::<B, 5>(shape, device) * sigma as f32 }
+                if last || sigma == 0.0 {
+                    det
+                } else {
+                    det + noise.normal::<B, 5>(shape, device) * sigma as f32
+                }
             }
             SamplerKind::DpmSolver2M => {
                 if last {
@@ -195,7 +221,8 @@ pub fn sample<B: Backend>(
                     let d = match &previous_x0 {
                         Some((prev, h_prev)) if i + 2 < ts.len() => {
                             let r = h_prev / h;
-                            x0.clone() * (1.0 + 1.0 / (2.0 * r)) as f32 - prev.clone() * (1.0 / (2.0 * r)) as f32
+                            x0.clone() * (1.0 + 1.0 / (2.0 * r)) as f32
+                                - prev.clone() * (1.0 / (2.0 * r)) as f32
                         }
                         _ => x0.clone(),
                     };

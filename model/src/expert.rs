@@ -84,7 +84,14 @@ impl<B: Backend> Mlp<B> {
         let layers = (0..n)
             .map(|i| {
                 let last = i + 1 == n;
-                MlpLayer::new(widths[i], widths[i + 1], norm[i], !last, if last { 0.0 } else { dropout }, device)
+                MlpLayer::new(
+                    widths[i],
+                    widths[i + 1],
+                    norm[i],
+                    !last,
+                    if last { 0.0 } else { dropout },
+                    device,
+                )
             })
             .collect();
         Self { layers }
@@ -110,12 +117,16 @@ pub struct TactileEncoder<B: Backend> {
     pub head: Dense<B>,
 }
 
-const TACTILE_CHANNELS: [usize; 4] = [2, 16, 32, 64];
+/// Channels of the tactile convolutions for an expert of `width`: 2 maps in, `width` at 4x4.
+fn tactile_channels(width: usize) -> [usize; 4] {
+    [2, (width / 4).max(1), (width / 2).max(1), width]
+}
 
 impl<B: Backend> TactileEncoder<B> {
     fn new(width: usize, device: &B::Device) -> Self {
-        let convs = (0..3).map(|i| Conv2d::new(TACTILE_CHANNELS[i], TACTILE_CHANNELS[i + 1], 3, 2, device)).collect();
-        Self { convs, head: Dense::new(64 * 16, width, true, device) }
+        let ch = tactile_channels(width);
+        let convs = (0..3).map(|i| Conv2d::new(ch[i], ch[i + 1], 3, 2, device)).collect();
+        Self { convs, head: Dense::new(width * 16, width, true, device) }
     }
 
     fn forward(&self, x: Tensor<B, 2>) -> Tensor<B, 2> {
@@ -124,7 +135,8 @@ impl<B: Backend> TactileEncoder<B> {
         for c in &self.convs {
             h = gelu(c.forward(h));
         }
-        self.head.forward(h.reshape([n, 64 * 16]))
+        let w = h.dims()[1];
+        self.head.forward(h.reshape([n, w * 16]))
     }
 }
 
@@ -136,13 +148,15 @@ pub struct TactileDecoder<B: Backend> {
 
 impl<B: Backend> TactileDecoder<B> {
     fn new(width: usize, device: &B::Device) -> Self {
-        let convs = (0..3).rev().map(|i| Conv2d::new(TACTILE_CHANNELS[i + 1], TACTILE_CHANNELS[i], 3, 1, device)).collect();
-        Self { head: Dense::new(width, 64 * 16, true, device), convs }
+        let ch = tactile_channels(width);
+        let convs = (0..3).rev().map(|i| Conv2d::new(ch[i + 1], ch[i], 3, 1, device)).collect();
+        Self { head: Dense::new(width, width * 16, true, device), convs }
     }
 
     fn forward(&self, z: Tensor<B, 2>) -> Tensor<B, 2> {
         let n = z.dims()[0];
-        let mut h = gelu(self.head.forward(z)).reshape([n, 64, 4, 4]);
+        let w = self.head.weight.dims()[1] / 16;
+        let mut h = gelu(self.head.forward(z)).reshape([n, w, 4, 4]);
         let last = self.convs.len() - 1;
         for (i, c) in self.convs.iter().enumerate() {
             h = crate::video::upsample2x(h);
@@ -198,7 +212,9 @@ impl<B: Backend> ModalityEncoder<B> {
                 Some(Decoder::Tactile(TactileDecoder::new(w, device))),
             ),
             Modality::Text => (
-                Encoder::Text(burn::nn::Initializer::Normal { mean: 0.0, std: 1.0 }.init([cfg.vocabulary, w], device)),
+                Encoder::Text(
+                    burn::nn::Initializer::Normal { mean: 0.0, std: 1.0 }.init([cfg.vocabulary, w], device),
+                ),
                 None,
             ),
             _ => (
@@ -243,11 +259,13 @@ fn mlp_params(widths: &[usize], norm: &[bool]) -> usize {
 }
 
 fn tactile_encoder_params(width: usize) -> usize {
-    (0..3).map(|i| conv_params(TACTILE_CHANNELS[i], TACTILE_CHANNELS[i + 1], 3)).sum::<usize>() + dense_params(64 * 16, width, true)
+    let ch = tactile_channels(width);
+    (0..3).map(|i| conv_params(ch[i], ch[i + 1], 3)).sum::<usize>() + dense_params(width * 16, width, true)
 }
 
 fn tactile_decoder_params(width: usize) -> usize {
-    dense_params(width, 64 * 16, true) + (0..3).map(|i| conv_params(TACTILE_CHANNELS[i + 1], TACTILE_CHANNELS[i], 3)).sum::<usize>()
+    let ch = tactile_channels(width);
+    dense_params(width, width * 16, true) + (0..3).map(|i| conv_params(ch[i + 1], ch[i], 3)).sum::<usize>()
 }
 
 /// Parameters of a [`ModalityEncoder`] (batch-norm running statistics included, as burn

@@ -23,7 +23,10 @@ pub struct FrameEncoderConfig {
 impl FrameEncoderConfig {
     /// Stride-2 stages down to 4 x 4.
     fn stages(&self) -> usize {
-        assert!(self.image_size >= 8 && self.image_size.is_power_of_two(), "image size must be a power of two ≥ 8");
+        assert!(
+            self.image_size >= 8 && self.image_size.is_power_of_two(),
+            "image size must be a power of two ≥ 8"
+        );
         (self.image_size / 4).trailing_zeros() as usize
     }
 
@@ -35,10 +38,10 @@ impl FrameEncoderConfig {
         let w = self.widths();
         let s = self.stages();
         let top = w[s] * 16;
-        let convs: usize = conv_params(3, w[0], 3)
-            + (0..s).map(|i| conv_params(w[i], w[i + 1], 3)).sum::<usize>();
-        let deconvs: usize = (0..s).map(|i| conv_params(w[i + 1], w[i], 3)).sum::<usize>()
-            + conv_params(w[0], 3, 3);
+        let convs: usize =
+            conv_params(3, w[0], 3) + (0..s).map(|i| conv_params(w[i], w[i + 1], 3)).sum::<usize>();
+        let deconvs: usize =
+            (0..s).map(|i| conv_params(w[i + 1], w[i], 3)).sum::<usize>() + conv_params(w[0], 3, 3);
         convs + deconvs + 2 * (top * self.latent) + top + self.latent
     }
 

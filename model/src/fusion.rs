@@ -98,7 +98,11 @@ mod tests {
         let device = Default::default();
         let z = Tensor::<TestBackend, 4>::from_floats([[[[1.0, -1.0], [2.0, 0.5]]]], &device);
         let present = Tensor::<TestBackend, 2, Bool>::from_bool([[true, true]].into(), &device);
-        let y = Fusion::new(FusionKind::Softmax, 2, 2, &device).forward(z, present).into_data().to_vec::<f32>().unwrap();
+        let y = Fusion::new(FusionKind::Softmax, 2, 2, &device)
+            .forward(z, present)
+            .into_data()
+            .to_vec::<f32>()
+            .unwrap();
         let f = |a: f32, b: f32| (a.exp() * a + b.exp() * b) / (a.exp() + b.exp());
         assert!((y[0] - f(1.0, 2.0)).abs() < 1e-6 && (y[1] - f(-1.0, 0.5)).abs() < 1e-6, "{y:?}");
     }
@@ -107,7 +111,10 @@ mod tests {
     fn symmetric_fusions_are_invariant_to_permuting_modalities() {
         let device = Default::default();
         let z = z(&device);
-        let present = Tensor::<TestBackend, 2, Bool>::from_bool([[true, true, false, true], [true, false, true, true]].into(), &device);
+        let present = Tensor::<TestBackend, 2, Bool>::from_bool(
+            [[true, true, false, true], [true, false, true, true]].into(),
+            &device,
+        );
         let perm = [2usize, 0, 3, 1];
         let idx = Tensor::<TestBackend, 1, Int>::from_ints(perm, &device);
         let zp = z.clone().select(2, idx.clone());
@@ -124,7 +131,10 @@ mod tests {
     #[test]
     fn a_masked_modality_has_no_influence_and_gets_no_gradient() {
         let device = Default::default();
-        let present = Tensor::<AB, 2, Bool>::from_bool([[true, false, true, true], [false, true, true, false]].into(), &device);
+        let present = Tensor::<AB, 2, Bool>::from_bool(
+            [[true, false, true, true], [false, true, true, false]].into(),
+            &device,
+        );
         for kind in [FusionKind::Softmax, FusionKind::Mean, FusionKind::Max, FusionKind::Concat] {
             let f = Fusion::<AB>::new(kind, 4, 5, &device);
             let base = Tensor::<AB, 4>::random([2, 3, 4, 5], Distribution::Normal(0.0, 1.0), &device);

@@ -90,8 +90,16 @@ mod tests {
     #[test]
     fn hard_projection_is_orthogonal_to_the_context() {
         let device = Default::default();
-        let y = Tensor::<TestBackend, 3>::random([2, 5, 7], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
-        let c = Tensor::<TestBackend, 3>::random([2, 5, 7], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
+        let y = Tensor::<TestBackend, 3>::random(
+            [2, 5, 7],
+            burn::tensor::Distribution::Normal(0.0, 1.0),
+            &device,
+        );
+        let c = Tensor::<TestBackend, 3>::random(
+            [2, 5, 7],
+            burn::tensor::Distribution::Normal(0.0, 1.0),
+            &device,
+        );
         let p = interact(InteractionKind::Hard, y, c.clone());
         let dot = (p * c).sum_dim(2).abs().max().into_scalar();
         assert!(dot < 1e-4, "⟨y', c⟩ = {dot}");

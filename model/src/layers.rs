@@ -9,7 +9,7 @@
 //! input concatenated on channels, multiplied by the `[O, 9C]` weight), which takes burn's much
 //! faster matmul path on the GPU.
 
-use burn::module::{Param, ParamId};
+use burn::module::Param;
 use burn::nn::Initializer;
 use burn::prelude::*;
 use burn::tensor::{DType, FloatDType};
@@ -67,7 +67,11 @@ pub fn temporal_conv_params(c_in: usize, c_out: usize) -> usize {
     c_out * c_in * 3 + c_out
 }
 
-fn uniform_init<B: Backend, const D: usize>(shape: [usize; D], fan_in: usize, device: &B::Device) -> Param<Tensor<B, D>> {
+fn uniform_init<B: Backend, const D: usize>(
+    shape: [usize; D],
+    fan_in: usize,
+    device: &B::Device,
+) -> Param<Tensor<B, D>> {
     // PyTorch's default for linear and conv layers: U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
     let bound = 1.0 / (fan_in as f64).sqrt();
     Initializer::Uniform { min: -bound, max: bound }.init(shape, device)
@@ -150,13 +154,12 @@ impl<B: Backend> Conv2d<B> {
         }
     }
 
-    /// Zero weights and bias: the layer starts by outputting zero.
+    /// Zero weights and bias: the layer starts by outputting zero (and still trains).
     pub fn zeroed(mut self) -> Self {
-        let (id_w, id_b) = (self.weight.id, self.bias.id);
         let [o, i, k, _] = self.weight.dims();
         let device = self.bias.device();
-        self.weight = Param::initialized(id_w, Tensor::zeros([o, i, k, k], &device));
-        self.bias = Param::initialized(id_b, Tensor::zeros([o], &device));
+        self.weight = Initializer::Zeros.init([o, i, k, k], &device);
+        self.bias = Initializer::Zeros.init([o], &device);
         self
     }
 
@@ -213,12 +216,14 @@ impl<B: Backend> Conv2d<B> {
     }
 }
 
-/// A 1D convolution over frames (kernel 3, same padding), applied at every pixel.
+/// A 1D convolution over frames (kernel 3, same padding), applied at every pixel: natively a
+/// `(3, 1)` 2D convolution over `[B, C, T, H·W]`, or three shifted copies in one product.
 #[derive(Module, Debug)]
 pub struct TemporalConv<B: Backend> {
     /// `[out, in, 3]`.
     pub weight: Param<Tensor<B, 3>>,
     pub bias: Param<Tensor<B, 1>>,
+    pub mode: ConvMode,
     pub compute: Compute,
 }
 
@@ -229,7 +234,7 @@ impl<B: Backend> TemporalConv<B> {
         } else {
             (uniform_init([c_out, c_in, 3], c_in * 3, device), uniform_init([c_out], c_in * 3, device))
         };
-        Self { weight, bias, compute: Compute::F32 }
+        Self { weight, bias, mode: ConvMode::Native, compute: Compute::F32 }
     }
 
     /// # Shapes
@@ -237,6 +242,14 @@ impl<B: Backend> TemporalConv<B> {
     pub fn forward(&self, x: Tensor<B, 5>) -> Tensor<B, 5> {
         let [b, t, c, h, w] = x.dims();
         let o = self.bias.dims()[0];
+        if self.mode == ConvMode::Native {
+            let xs = self.compute.cast(x.reshape([b, t, c, h * w]).swap_dims(1, 2));
+            let weight = self.compute.cast(self.weight.val().reshape([o, c, 3, 1]));
+            let options = burn::tensor::ops::ConvOptions::new([1, 1], [1, 0], [1, 1], 1);
+            let y = self.compute.output(burn::tensor::module::conv2d(xs, weight, None, options));
+            let y = y.swap_dims(1, 2).reshape([b, t, o, h, w]);
+            return y + self.bias.val().reshape([1, 1, o, 1, 1]);
+        }
         // Three shifted copies in time, then one product over (shift, channel).
         let xc = self.compute.cast(x);
         let xp = xc.pad([(1, 1), (0, 0), (0, 0), (0, 0)], burn::tensor::ops::PadMode::Constant(0.0));
@@ -250,16 +263,57 @@ impl<B: Backend> TemporalConv<B> {
     }
 }
 
-/// Replaces a parameter's value while keeping its id (for loading and EMA).
-pub fn param_like<B: Backend, const D: usize>(id: ParamId, value: Tensor<B, D>) -> Param<Tensor<B, D>> {
-    Param::initialized(id, value)
+/// Group normalization, `Y = (X − μ_g) / √(σ²_g + ε) · γ + β` over groups of channels (with
+/// all their pixels), in f32. The group means are matrix products with a ones vector: on the
+/// CPU backend that is ten times faster than its reductions (measured in `docs/BENCHMARKS.md`).
+#[derive(Module, Debug)]
+pub struct GroupNorm<B: Backend> {
+    pub gamma: Param<Tensor<B, 1>>,
+    pub beta: Param<Tensor<B, 1>>,
+    pub groups: usize,
+    pub epsilon: f64,
+}
+
+impl<B: Backend> GroupNorm<B> {
+    pub fn new(groups: usize, channels: usize, device: &B::Device) -> Self {
+        assert!(channels % groups == 0, "{channels} channels do not split into {groups} groups");
+        Self {
+            gamma: Initializer::Ones.init([channels], device),
+            beta: Initializer::Zeros.init([channels], device),
+            groups,
+            epsilon: 1e-5,
+        }
+    }
+
+    /// # Shapes
+    /// - `x`: `[N, C, ...]` → `[N, C, ...]`
+    pub fn forward<const D: usize>(&self, x: Tensor<B, D>) -> Tensor<B, D> {
+        let dims = x.dims();
+        let (n, c) = (dims[0], dims[1]);
+        let len = x.shape().num_elements() / (n * self.groups);
+        let device = x.device();
+        let ones = Tensor::<B, 2>::ones([len, 1], &device).div_scalar(len as f32);
+        let g = x.reshape([n * self.groups, len]);
+        let mean = g.clone().matmul(ones.clone());
+        let var = (g.clone().square().matmul(ones) - mean.clone().square()).clamp_min(0.0);
+        let y = (g - mean) / (var + self.epsilon).sqrt();
+        let mut shape = [1usize; D];
+        shape[1] = c;
+        y.reshape(dims) * self.gamma.val().reshape(shape) + self.beta.val().reshape(shape)
+    }
 }
 
 /// Multi-head scaled dot-product attention over `[N, L, C]` token sets.
 ///
 /// # Shapes
 /// - `q`: `[N, Lq, C]`, `k`, `v`: `[N, Lk, C]` → `[N, Lq, C]`
-pub fn attention<B: Backend>(q: Tensor<B, 3>, k: Tensor<B, 3>, v: Tensor<B, 3>, heads: usize, compute: Compute) -> Tensor<B, 3> {
+pub fn attention<B: Backend>(
+    q: Tensor<B, 3>,
+    k: Tensor<B, 3>,
+    v: Tensor<B, 3>,
+    heads: usize,
+    compute: Compute,
+) -> Tensor<B, 3> {
     let [n, lq, c] = q.dims();
     let lk = k.dims()[1];
     let dh = c / heads;
@@ -296,11 +350,22 @@ mod tests {
     }
 
     #[test]
+    fn group_norm_matches_burns() {
+        let device = Default::default();
+        let x = Tensor::<TestBackend, 4>::random([2, 6, 3, 5], Distribution::Normal(1.0, 2.0), &device);
+        let ours = GroupNorm::<TestBackend>::new(3, 6, &device).forward(x.clone());
+        let burns = burn::nn::GroupNormConfig::new(3, 6).init::<TestBackend>(&device).forward(x);
+        assert!((ours - burns).abs().max().into_scalar() < 1e-4);
+    }
+
+    #[test]
     fn temporal_conv_is_a_convolution_over_frames() {
         let device = Default::default();
         let conv = TemporalConv::<TestBackend>::new(3, 2, false, &device);
         let x = Tensor::<TestBackend, 5>::random([1, 4, 3, 2, 2], Distribution::Normal(0.0, 1.0), &device);
         let y = conv.forward(x.clone());
+        let gemm = TemporalConv { mode: ConvMode::Gemm, ..conv.clone() }.forward(x.clone());
+        assert!((y.clone() - gemm).abs().max().into_scalar() < 1e-5, "both modes agree");
         // Frame 1, pixel (0, 1), output channel 1, by hand: sum over k of W[1, c, k] x[t - 1 + k].
         let w = conv.weight.val().into_data().to_vec::<f32>().unwrap();
         let b = conv.bias.val().into_data().to_vec::<f32>().unwrap();

@@ -21,6 +21,7 @@ pub mod fusion;
 pub mod interaction;
 pub mod layers;
 pub mod simulator;
+pub mod training;
 pub mod video;
 
 /// The backend unit tests run on (the CPU backend the workspace builds).

@@ -35,7 +35,11 @@ impl SimulatorConfig {
             panic!("{e}");
         }
         Simulator {
-            encoders: self.modalities.iter().map(|m| ModalityEncoder::new(*m, &self.expert, self.feature_dim, device)).collect(),
+            encoders: self
+                .modalities
+                .iter()
+                .map(|m| ModalityEncoder::new(*m, &self.expert, self.feature_dim, device))
+                .collect(),
             fusion: Fusion::new(self.fusion, self.modalities.len(), self.feature_dim, device),
             frame_encoder: self.frame_encoder.init(device),
             unet: self.unet.init(device),
@@ -111,7 +115,12 @@ impl<B: Backend> Simulator<B> {
     /// - `features`: `[B, T, M, d]` projected modality features
     /// - `present`: `[B, M]`
     /// - `history`: `[B, history, d]`, `z_x` of the context frames
-    pub fn condition(&self, features: Tensor<B, 4>, present: Tensor<B, 2, Bool>, history: Tensor<B, 3>) -> Conditioning<B> {
+    pub fn condition(
+        &self,
+        features: Tensor<B, 4>,
+        present: Tensor<B, 2, Bool>,
+        history: Tensor<B, 3>,
+    ) -> Conditioning<B> {
         let c = &self.config;
         let [b, t, m, d] = features.dims();
         let h = c.history;
@@ -156,15 +165,29 @@ impl<B: Backend> Simulator<B> {
     ///
     /// # Shapes
     /// - `noisy`: `[B, F, 3, H, W]`, `context`: `[B, history, 3, H, W]`, `tokens`: `[B, h_a + F, d]`
-    pub fn denoise(&self, noisy: Tensor<B, 5>, context: Tensor<B, 5>, t: &[i64], tokens: Tensor<B, 3>) -> Tensor<B, 5> {
+    pub fn denoise(
+        &self,
+        noisy: Tensor<B, 5>,
+        context: Tensor<B, 5>,
+        t: &[i64],
+        tokens: Tensor<B, 3>,
+    ) -> Tensor<B, 5> {
         let device = noisy.device();
         let tv: Vec<f32> = t.iter().map(|&x| x as f32).collect();
         let t = Tensor::<B, 1>::from_floats(tv.as_slice(), &device);
         self.unet.forward(noisy, self.seen_context(context), t, self.tokens_per_frame(tokens))
     }
 
-    /// `L = λ1 L_VDM + λ2 L_SSL + λ3 L_NORM`, plus a baseline's alignment loss (§2.3).
+    /// `L = λ1 L_VDM + λ2 L_SSL + λ3 L_NORM`, plus a baseline's alignment loss (§2.3), at
+    /// uniformly drawn timesteps.
     pub fn loss(&self, batch: &Batch<B>, schedule: &Schedule, noise: &mut Noise) -> Losses<B> {
+        let b = batch.frames.dims()[0];
+        let ts = noise.timesteps(b, schedule.len());
+        self.loss_at(batch, schedule, noise, &ts)
+    }
+
+    /// The loss at the given timesteps, one per clip.
+    pub fn loss_at(&self, batch: &Batch<B>, schedule: &Schedule, noise: &mut Noise, ts: &[i64]) -> Losses<B> {
         let c = &self.config;
         let device = batch.frames.device();
         let [b, t, _, hh, ww] = batch.frames.dims();
@@ -198,26 +221,33 @@ impl<B: Backend> Simulator<B> {
         let align = match c.feature_learning {
             FeatureLearning::Paper => Tensor::zeros([1], &device),
             FeatureLearning::ImageBind => {
-                let losses: Vec<_> = projected.iter().map(|p| info_nce(p.clone(), z_x.clone(), 0.07)).collect();
+                let losses: Vec<_> =
+                    projected.iter().map(|p| info_nce(p.clone(), z_x.clone(), 0.07)).collect();
                 Tensor::cat(losses, 0).mean()
             }
-            FeatureLearning::Mutex => (cond.fused.clone().slice(s![.., h..t, ..]) - z_x.clone().slice(s![.., h..t, ..])).square().mean(),
+            FeatureLearning::Mutex => (cond.fused.clone().slice(s![.., h..t, ..])
+                - z_x.clone().slice(s![.., h..t, ..]))
+            .square()
+            .mean(),
         };
 
         // L_VDM: v-prediction with min-SNR weights, uniform timesteps.
         let x0 = batch.frames.clone().slice(s![.., h..t, .., .., ..]);
         let context = batch.frames.clone().slice(s![.., 0..h, .., .., ..]);
-        let ts = noise.timesteps(b, schedule.len());
         let eps = noise.normal::<B, 5>([b, t - h, 3, hh, ww], &device);
-        let (x_t, v) = q_sample(schedule, x0, eps, &ts);
-        let pred = self.denoise(x_t, context, &ts, cond.tokens);
-        let weights: Vec<f32> = ts.iter().map(|&t| schedule.min_snr_weight(t, c.diffusion.min_snr_gamma) as f32).collect();
+        let (x_t, v) = q_sample(schedule, x0, eps, ts);
+        let pred = self.denoise(x_t, context, ts, cond.tokens);
+        let weights: Vec<f32> =
+            ts.iter().map(|&t| schedule.min_snr_weight(t, c.diffusion.min_snr_gamma) as f32).collect();
         let weights = Tensor::<B, 1>::from_floats(weights.as_slice(), &device);
         let per_sample = (pred - v).square().reshape([b, (t - h) * 3 * hh * ww]).mean_dim(1).reshape([b]);
         let vdm = (per_sample * weights).mean();
 
         let w = &c.loss;
-        let total = vdm.clone() * w.vdm as f32 + ssl.clone() * w.ssl as f32 + norm.clone() * w.norm as f32 + align.clone() * w.align as f32;
+        let total = vdm.clone() * w.vdm as f32
+            + ssl.clone() * w.ssl as f32
+            + norm.clone() * w.norm as f32
+            + align.clone() * w.align as f32;
         Losses { total, vdm, ssl, norm, align }
     }
 
@@ -226,11 +256,20 @@ impl<B: Backend> Simulator<B> {
     /// # Shapes
     /// - `context`: `[B, history, 3, H, W]` in [-1, 1], `tokens`: `[B, h_a + F, d]`
     /// - output: `[B, F, 3, H, W]` in [-1, 1]
-    pub fn sample(&self, context: Tensor<B, 5>, tokens: Tensor<B, 3>, schedule: &Schedule, cfg: SamplerConfig, noise: &mut Noise) -> Tensor<B, 5> {
+    pub fn sample(
+        &self,
+        context: Tensor<B, 5>,
+        tokens: Tensor<B, 3>,
+        schedule: &Schedule,
+        cfg: SamplerConfig,
+        noise: &mut Noise,
+    ) -> Tensor<B, 5> {
         let [b, _, _, h, w] = context.dims();
         let device = context.device();
         let f = self.config.horizon;
-        sample(schedule, cfg, [b, f, 3, h, w], noise, &device, |x, t| self.denoise(x, context.clone(), &vec![t; b], tokens.clone()))
+        sample(schedule, cfg, [b, f, 3, h, w], noise, &device, |x, t| {
+            self.denoise(x, context.clone(), &vec![t; b], tokens.clone())
+        })
     }
 }
 

@@ -8,13 +8,13 @@
 //! action tokens, and temporal attention attends over all frames at each pixel.
 
 use burn::module::Param;
-use burn::nn::{GroupNorm, LayerNorm, LayerNormConfig};
+use burn::nn::{LayerNorm, LayerNormConfig};
 use burn::prelude::*;
 use burn::tensor::activation::gelu;
 
 use super::resnet::{BlockOptions, group_norm, norm_params};
 use super::{space_into_tokens, time_into_tokens, tokens_into_space, tokens_into_time};
-use crate::layers::{Compute, Dense, attention, dense_params};
+use crate::layers::{Compute, Dense, GroupNorm, attention, dense_params};
 
 fn layer_norm<B: Backend>(c: usize, device: &B::Device) -> LayerNorm<B> {
     LayerNormConfig::new(c).init(device)
@@ -94,7 +94,14 @@ pub struct SpatialTransformer<B: Backend> {
 }
 
 impl<B: Backend> SpatialTransformer<B> {
-    pub fn new(c: usize, c_cond: usize, heads: usize, ff_mult: usize, o: BlockOptions, device: &B::Device) -> Self {
+    pub fn new(
+        c: usize,
+        c_cond: usize,
+        heads: usize,
+        ff_mult: usize,
+        o: BlockOptions,
+        device: &B::Device,
+    ) -> Self {
         Self {
             norm: group_norm(o.groups, c, device),
             proj_in: Dense::new(c, c, true, device).with_compute(o.compute),
@@ -136,7 +143,14 @@ pub struct TemporalAttention<B: Backend> {
 }
 
 impl<B: Backend> TemporalAttention<B> {
-    pub fn new(c: usize, frames: usize, heads: usize, ff_mult: usize, o: BlockOptions, device: &B::Device) -> Self {
+    pub fn new(
+        c: usize,
+        frames: usize,
+        heads: usize,
+        ff_mult: usize,
+        o: BlockOptions,
+        device: &B::Device,
+    ) -> Self {
         let mut feed_forward = FeedForward::new(c, ff_mult, o.compute, device);
         feed_forward.proj_out = Dense::zeros(ff_mult * c, c, device).with_compute(o.compute);
         Self {
@@ -194,7 +208,14 @@ pub fn spatial_transformer_params(c: usize, c_cond: usize, ff_mult: usize) -> us
 }
 
 /// FLOPs of an [`SpatialTransformer`].
-pub fn spatial_transformer_flops(c: usize, c_cond: usize, ff_mult: usize, images: usize, pixels: usize, cond_tokens: usize) -> u64 {
+pub fn spatial_transformer_flops(
+    c: usize,
+    c_cond: usize,
+    ff_mult: usize,
+    images: usize,
+    pixels: usize,
+    cond_tokens: usize,
+) -> u64 {
     let tokens = images * pixels;
     2 * 2 * (tokens * c * c) as u64
         + attention_flops(c, c, images, pixels, pixels)
@@ -204,11 +225,17 @@ pub fn spatial_transformer_flops(c: usize, c_cond: usize, ff_mult: usize, images
 
 /// Parameters of an [`TemporalAttention`].
 pub fn temporal_attention_params(c: usize, frames: usize, ff_mult: usize) -> usize {
-    2 * norm_params(c) + frames * c + attention_params(c, c) + 2 * dense_params(c, c, true) + feed_forward_params(c, ff_mult)
+    2 * norm_params(c)
+        + frames * c
+        + attention_params(c, c)
+        + 2 * dense_params(c, c, true)
+        + feed_forward_params(c, ff_mult)
 }
 
 /// FLOPs of an [`TemporalAttention`].
 pub fn temporal_attention_flops(c: usize, frames: usize, ff_mult: usize, clips: usize, pixels: usize) -> u64 {
     let tokens = clips * pixels * frames;
-    attention_flops(c, c, clips * pixels, frames, frames) + 2 * 2 * (tokens * c * c) as u64 + feed_forward_flops(c, ff_mult, tokens)
+    attention_flops(c, c, clips * pixels, frames, frames)
+        + 2 * 2 * (tokens * c * c) as u64
+        + feed_forward_flops(c, ff_mult, tokens)
 }

@@ -1,11 +1,14 @@
 //! Residual blocks: one spatial, one temporal.
 
-use burn::nn::{Dropout, DropoutConfig, GroupNorm, GroupNormConfig};
+use burn::nn::{Dropout, DropoutConfig};
 use burn::prelude::*;
 use burn::tensor::activation::silu;
 
 use super::{batch_into_frames, frames_into_batch};
-use crate::layers::{Compute, Conv2d, ConvMode, Dense, TemporalConv, conv_params, dense_params, temporal_conv_params};
+use crate::layers::{
+    Compute, Conv2d, ConvMode, Dense, GroupNorm, TemporalConv, conv_params, dense_params,
+    temporal_conv_params,
+};
 
 /// Parameters of a group norm over `c` channels.
 pub fn norm_params(c: usize) -> usize {
@@ -13,7 +16,7 @@ pub fn norm_params(c: usize) -> usize {
 }
 
 pub fn group_norm<B: Backend>(groups: usize, c: usize, device: &B::Device) -> GroupNorm<B> {
-    GroupNormConfig::new(groups.min(c), c).init(device)
+    GroupNorm::new(groups.min(c), c, device)
 }
 
 /// `h = conv2(silu(norm2(conv1(silu(norm1(x))) + W silu(temb))))`, `out = skip(x) + h`, with the
@@ -81,6 +84,7 @@ impl<B: Backend> TemporalConvBlock<B> {
         let convs = (0..depth)
             .map(|i| {
                 let mut conv = TemporalConv::new(c, c, i + 1 == depth, device);
+                conv.mode = o.conv;
                 conv.compute = o.compute;
                 conv
             })

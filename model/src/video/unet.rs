@@ -7,21 +7,20 @@
 //! block; the output is the v-prediction for each target frame.
 
 use burn::module::Param;
-use burn::nn::GroupNorm;
 use burn::prelude::*;
 use burn::tensor::activation::silu;
 use serde::{Deserialize, Serialize};
 
 use super::attention::{
-    SpatialTransformer, TemporalAttention, spatial_transformer_flops, spatial_transformer_params, temporal_attention_flops,
-    temporal_attention_params,
+    SpatialTransformer, TemporalAttention, spatial_transformer_flops, spatial_transformer_params,
+    temporal_attention_flops, temporal_attention_params,
 };
 use super::resnet::{
-    BlockOptions, ResBlock2d, TemporalConvBlock, group_norm, norm_params, resblock_flops, resblock_params, temporal_block_flops,
-    temporal_block_params,
+    BlockOptions, ResBlock2d, TemporalConvBlock, group_norm, norm_params, resblock_flops, resblock_params,
+    temporal_block_flops, temporal_block_params,
 };
 use super::{batch_into_frames, frames_into_batch, timestep_embedding, upsample2x};
-use crate::layers::{Compute, Conv2d, ConvMode, Dense, conv_params, dense_params};
+use crate::layers::{Compute, Conv2d, ConvMode, Dense, GroupNorm, conv_params, dense_params};
 
 /// Configuration of the UNet; field names are final once a checkpoint is saved.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -120,10 +119,16 @@ impl UNet3dConfig {
         for (l, m) in self.channel_mults.iter().enumerate() {
             let c = self.base_channels * m;
             if c % self.norm_groups.min(c) != 0 {
-                return Err(format!("level {l} has {c} channels, not divisible into {} groups", self.norm_groups));
+                return Err(format!(
+                    "level {l} has {c} channels, not divisible into {} groups",
+                    self.norm_groups
+                ));
             }
             if self.attention_resolutions.contains(&(self.image_size >> l)) && c % self.head_dim != 0 {
-                return Err(format!("level {l} has {c} channels, not divisible into heads of {}", self.head_dim));
+                return Err(format!(
+                    "level {l} has {c} channels, not divisible into heads of {}",
+                    self.head_dim
+                ));
             }
         }
         if self.layers_per_block == 0 || self.frames == 0 || self.cond_tokens == 0 {
@@ -178,7 +183,12 @@ impl UNet3dConfig {
     }
 
     fn options(&self) -> BlockOptions {
-        BlockOptions { groups: self.norm_groups, dropout: self.dropout, conv: self.conv, compute: self.compute }
+        BlockOptions {
+            groups: self.norm_groups,
+            dropout: self.dropout,
+            conv: self.conv,
+            compute: self.compute,
+        }
     }
 
     fn layer<B: Backend>(&self, p: LayerPlan, device: &B::Device) -> Layer<B> {
@@ -186,12 +196,12 @@ impl UNet3dConfig {
         Layer {
             resnet: ResBlock2d::new(p.c_in, p.c_out, self.time_dim(), o, device),
             temporal_conv: TemporalConvBlock::new(p.c_out, self.temporal_convs, o, device),
-            spatial: p
-                .attention
-                .then(|| SpatialTransformer::new(p.c_out, self.cond_dim, self.heads(p.c_out), self.ff_mult, o, device)),
-            temporal_attention: p
-                .attention
-                .then(|| TemporalAttention::new(p.c_out, self.frames, self.heads(p.c_out), self.ff_mult, o, device)),
+            spatial: p.attention.then(|| {
+                SpatialTransformer::new(p.c_out, self.cond_dim, self.heads(p.c_out), self.ff_mult, o, device)
+            }),
+            temporal_attention: p.attention.then(|| {
+                TemporalAttention::new(p.c_out, self.frames, self.heads(p.c_out), self.ff_mult, o, device)
+            }),
         }
     }
 
@@ -213,8 +223,14 @@ impl UNet3dConfig {
         let mut f = images as u64 * resblock_flops(p.c_in, p.c_out, self.time_dim(), pixels)
             + temporal_block_flops(p.c_out, self.temporal_convs, images * pixels);
         if p.attention {
-            f += spatial_transformer_flops(p.c_out, self.cond_dim, self.ff_mult, images, pixels, self.cond_tokens)
-                + temporal_attention_flops(p.c_out, self.frames, self.ff_mult, clips, pixels);
+            f += spatial_transformer_flops(
+                p.c_out,
+                self.cond_dim,
+                self.ff_mult,
+                images,
+                pixels,
+                self.cond_tokens,
+            ) + temporal_attention_flops(p.c_out, self.frames, self.ff_mult, clips, pixels);
         }
         f
     }
@@ -236,7 +252,8 @@ impl UNet3dConfig {
                 n += conv_params(c, c, 3);
             }
         }
-        let mid = LayerPlan { c_in: plan.mid, c_out: plan.mid, attention: true, resolution: plan.mid_resolution };
+        let mid =
+            LayerPlan { c_in: plan.mid, c_out: plan.mid, attention: true, resolution: plan.mid_resolution };
         n += self.layer_params(mid) + self.layer_params(LayerPlan { attention: false, ..mid });
         n + norm_params(b) + conv_params(b, 3, 3)
     }
@@ -249,7 +266,8 @@ impl UNet3dConfig {
         let c_in = (3 + 3 * self.context_frames) as u64;
         let b = self.base_channels as u64;
         let d = self.cond_dim as u64;
-        let mut f = 2 * images * s * s * 9 * (c_in * b + b * 3) + 2 * images * self.cond_tokens as u64 * 8 * d * d;
+        let mut f =
+            2 * images * s * s * 9 * (c_in * b + b * 3) + 2 * images * self.cond_tokens as u64 * 8 * d * d;
         for (layers, resample) in &plan.down {
             f += layers.iter().map(|p| self.layer_flops(*p, clips)).sum::<u64>();
             if *resample {
@@ -258,7 +276,8 @@ impl UNet3dConfig {
                 f += 2 * images * r * r * 9 * c * c;
             }
         }
-        let mid = LayerPlan { c_in: plan.mid, c_out: plan.mid, attention: true, resolution: plan.mid_resolution };
+        let mid =
+            LayerPlan { c_in: plan.mid, c_out: plan.mid, attention: true, resolution: plan.mid_resolution };
         f += self.layer_flops(mid, clips) + self.layer_flops(LayerPlan { attention: false, ..mid }, clips);
         for (layers, resample) in &plan.up {
             f += layers.iter().map(|p| self.layer_flops(*p, clips)).sum::<u64>();
@@ -289,14 +308,16 @@ impl UNet3dConfig {
                 resample: resample.then(|| conv(c, c, 3, if up { 1 } else { 2 })),
             }
         };
-        let mid = LayerPlan { c_in: plan.mid, c_out: plan.mid, attention: true, resolution: plan.mid_resolution };
+        let mid =
+            LayerPlan { c_in: plan.mid, c_out: plan.mid, attention: true, resolution: plan.mid_resolution };
         UNet3d {
             time_embed: vec![Dense::new(b, t, true, device), Dense::new(t, t, true, device)],
             cond_embed: vec![
                 Dense::new(self.cond_dim, 4 * self.cond_dim, true, device).with_compute(o.compute),
                 Dense::new(4 * self.cond_dim, self.cond_dim, true, device).with_compute(o.compute),
             ],
-            cond_position: burn::nn::Initializer::Normal { mean: 0.0, std: 0.02 }.init([self.cond_tokens, self.cond_dim], device),
+            cond_position: burn::nn::Initializer::Normal { mean: 0.0, std: 0.02 }
+                .init([self.cond_tokens, self.cond_dim], device),
             conv_in: conv(3 + 3 * self.context_frames, b, 3, 1),
             down: plan.down.iter().map(|l| level(l, false)).collect(),
             mid: vec![self.layer(mid, device), self.layer(LayerPlan { attention: false, ..mid }, device)],
@@ -310,7 +331,13 @@ impl UNet3dConfig {
 }
 
 impl<B: Backend> Layer<B> {
-    fn forward(&self, x: Tensor<B, 4>, temb: Tensor<B, 2>, cond: Tensor<B, 3>, frames: usize) -> Tensor<B, 4> {
+    fn forward(
+        &self,
+        x: Tensor<B, 4>,
+        temb: Tensor<B, 2>,
+        cond: Tensor<B, 3>,
+        frames: usize,
+    ) -> Tensor<B, 4> {
         let mut x = self.resnet.forward(x, temb);
         x = self.temporal_conv.forward(x, frames);
         if let Some(s) = &self.spatial {
@@ -331,7 +358,13 @@ impl<B: Backend> UNet3d<B> {
     /// - `t`: `[B]` diffusion timesteps
     /// - `cond`: `[B, F, K, d]`: the action tokens each frame attends to
     /// - output: `[B, F, 3, H, W]`
-    pub fn forward(&self, noisy: Tensor<B, 5>, context: Tensor<B, 5>, t: Tensor<B, 1>, cond: Tensor<B, 4>) -> Tensor<B, 5> {
+    pub fn forward(
+        &self,
+        noisy: Tensor<B, 5>,
+        context: Tensor<B, 5>,
+        t: Tensor<B, 1>,
+        cond: Tensor<B, 4>,
+    ) -> Tensor<B, 5> {
         let [b, f, _, h, w] = noisy.dims();
         let hx = context.dims()[1];
         // Every target frame gets all context frames on its channels.

@@ -1,0 +1,394 @@
+//! Training: Adam (lr 1e-4, betas 0.9 / 0.99), global-norm gradient clipping, an exponential
+//! moving average of the weights (0.995 every 10 steps), modality dropout, and one step of
+//! `L = 10 L_VDM + 1 L_SSL + 0.1 L_NORM`. Data loading and logging live in the services.
+
+use std::collections::HashMap;
+
+use burn::module::{AutodiffModule, ModuleMapper, ModuleVisitor, Param, ParamId};
+use burn::optim::adaptor::OptimizerAdaptor;
+use burn::optim::{Adam, AdamConfig, GradientsParams, Optimizer};
+use burn::prelude::*;
+use burn::tensor::backend::AutodiffBackend;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::diffusion::{Noise, Schedule};
+use crate::simulator::{Batch, Simulator};
+
+/// Optimisation settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OptimConfig {
+    pub learning_rate: f64,
+    pub beta1: f32,
+    pub beta2: f32,
+    pub epsilon: f32,
+    /// Largest global gradient norm; larger gradients are scaled down.
+    pub grad_clip: f32,
+    /// The EMA's largest decay; it warms up as in `ema_pytorch` (which the official code uses):
+    /// `min(ema_decay, 1 − (1 + k)^(−2/3))` at the k-th update.
+    pub ema_decay: f64,
+    pub ema_every: usize,
+    /// Steps during which the EMA simply copies the weights.
+    pub ema_after: usize,
+    /// Chance that a modality is hidden from a training clip (mmsim's addition: it teaches the
+    /// masked fusion to cope with the missing sensors the pipeline must survive).
+    pub modality_dropout: f64,
+    /// Chance that every modality is hidden (the no-action case).
+    pub all_dropout: f64,
+}
+
+impl Default for OptimConfig {
+    fn default() -> Self {
+        Self {
+            learning_rate: 1e-4,
+            beta1: 0.9,
+            beta2: 0.99,
+            epsilon: 1e-8,
+            grad_clip: 1.0,
+            ema_decay: 0.995,
+            ema_every: 10,
+            ema_after: 100,
+            modality_dropout: 0.15,
+            all_dropout: 0.05,
+        }
+    }
+}
+
+/// Float parameters of a module by dotted path, flattened to rank 1.
+struct Collect<B: Backend> {
+    path: Vec<String>,
+    out: HashMap<String, Tensor<B, 1>>,
+}
+
+impl<B: Backend> ModuleVisitor<B> for Collect<B> {
+    fn enter_module(&mut self, name: &str, _: &str) {
+        self.path.push(name.to_string());
+    }
+    fn exit_module(&mut self, _: &str, _: &str) {
+        self.path.pop();
+    }
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
+        let t = param.val();
+        let n = t.shape().num_elements();
+        self.out.insert(self.path.join("."), t.reshape([n]));
+    }
+}
+
+/// `ema ← decay · ema + (1 − decay) · online`, matched by path.
+struct Blend<B: Backend> {
+    path: Vec<String>,
+    online: HashMap<String, Tensor<B, 1>>,
+    decay: f64,
+}
+
+impl<B: Backend> ModuleMapper<B> for Blend<B> {
+    fn enter_module(&mut self, name: &str, _: &str) {
+        self.path.push(name.to_string());
+    }
+    fn exit_module(&mut self, _: &str, _: &str) {
+        self.path.pop();
+    }
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<B, D>>) -> Param<Tensor<B, D>> {
+        let key = self.path.join(".");
+        let (id, old, mapper) = param.consume();
+        let new = match self.online.get(&key) {
+            Some(o) => {
+                let shape = old.dims();
+                old.mul_scalar(self.decay) + o.clone().reshape(shape).mul_scalar(1.0 - self.decay)
+            }
+            None => old,
+        };
+        Param::from_mapped_value(id, new.detach(), mapper)
+    }
+}
+
+/// Blends `online` into `ema` (both on the same backend).
+pub fn ema_update<B: Backend, M: Module<B>>(ema: M, online: &M, decay: f64) -> M {
+    let mut c = Collect { path: Vec::new(), out: HashMap::new() };
+    online.visit(&mut c);
+    ema.map(&mut Blend { path: Vec::new(), online: c.out, decay })
+}
+
+/// Sums `|g|²` of every parameter's gradient.
+struct GradNorm<'g, B: AutodiffBackend> {
+    grads: &'g GradientsParams,
+    sum: Option<Tensor<B::InnerBackend, 1>>,
+}
+
+impl<B: AutodiffBackend> ModuleVisitor<B> for GradNorm<'_, B> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
+        if let Some(g) = self.grads.get::<B::InnerBackend, D>(param.id) {
+            let s = g.square().sum();
+            self.sum = Some(match self.sum.take() {
+                Some(acc) => acc + s,
+                None => s,
+            });
+        }
+    }
+}
+
+/// Scales every gradient by a factor.
+struct GradScale<'g, B: AutodiffBackend> {
+    grads: &'g mut GradientsParams,
+    factor: f32,
+    ids: Vec<ParamId>,
+    _b: std::marker::PhantomData<B>,
+}
+
+impl<B: AutodiffBackend> ModuleVisitor<B> for GradScale<'_, B> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
+        if let Some(g) = self.grads.remove::<B::InnerBackend, D>(param.id) {
+            self.grads.register(param.id, g.mul_scalar(self.factor));
+            self.ids.push(param.id);
+        }
+    }
+}
+
+/// Clips the global gradient norm to `max_norm` (as `torch.nn.utils.clip_grad_norm_` does; burn's
+/// own clipping is per parameter). Returns the norm before clipping.
+pub fn clip_grad_norm<B: AutodiffBackend, M: AutodiffModule<B>>(
+    grads: &mut GradientsParams,
+    model: &M,
+    max_norm: f32,
+) -> f32 {
+    let mut n = GradNorm::<B> { grads, sum: None };
+    model.visit(&mut n);
+    let norm = n.sum.map(|s| s.into_scalar().elem::<f32>().sqrt()).unwrap_or(0.0);
+    if norm > max_norm && norm.is_finite() {
+        let mut s = GradScale::<B> {
+            grads,
+            factor: max_norm / (norm + 1e-6),
+            ids: Vec::new(),
+            _b: Default::default(),
+        };
+        model.visit(&mut s);
+    }
+    norm
+}
+
+/// The loss values of one step, on the host.
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize)]
+pub struct StepLosses {
+    pub total: f32,
+    pub vdm: f32,
+    pub ssl: f32,
+    pub norm: f32,
+    pub align: f32,
+    pub grad_norm: f32,
+}
+
+/// Trains a simulator on the autodiff backend `B`.
+pub struct Trainer<B: AutodiffBackend> {
+    pub model: Simulator<B>,
+    pub ema: Simulator<B::InnerBackend>,
+    pub optim: OptimizerAdaptor<Adam, Simulator<B>, B>,
+    pub cfg: OptimConfig,
+    pub schedule: Schedule,
+    pub step: usize,
+    /// EMA updates made so far.
+    pub ema_updates: usize,
+    noise: Noise,
+    rng: ChaCha8Rng,
+}
+
+impl<B: AutodiffBackend> Trainer<B> {
+    pub fn new(model: Simulator<B>, cfg: OptimConfig, seed: u64) -> Self {
+        // Initialise every parameter once, so the EMA copy shares values and ids.
+        let device = model.devices().first().cloned().expect("a device");
+        let mut model = model.fork(&device);
+        model.frame_encoder = model.frame_encoder.no_grad();
+        let ema = model.valid();
+        let optim = AdamConfig::new()
+            .with_beta_1(cfg.beta1)
+            .with_beta_2(cfg.beta2)
+            .with_epsilon(cfg.epsilon)
+            .init::<B, Simulator<B>>();
+        let schedule = Schedule::cosine(model.config.diffusion.timesteps);
+        Self {
+            model,
+            ema,
+            optim,
+            cfg,
+            schedule,
+            step: 0,
+            ema_updates: 0,
+            noise: Noise::new(seed),
+            rng: ChaCha8Rng::seed_from_u64(seed ^ 0xd20),
+        }
+    }
+
+    /// The modalities shown to each clip of a batch (random dropout, never on the first clip of
+    /// the first step so tests stay simple to reason about).
+    pub fn dropout_mask(&mut self, batch: usize) -> Vec<Vec<bool>> {
+        let m = self.model.config.modalities.len();
+        (0..batch)
+            .map(|_| {
+                if self.rng.random_bool(self.cfg.all_dropout) {
+                    return vec![false; m];
+                }
+                (0..m).map(|_| !self.rng.random_bool(self.cfg.modality_dropout)).collect()
+            })
+            .collect()
+    }
+
+    /// One optimisation step on `batch`.
+    pub fn step(&mut self, batch: &Batch<B>) -> StepLosses {
+        let losses = self.model.loss(batch, &self.schedule, &mut self.noise);
+        let grads = losses.total.backward();
+        let mut grads = GradientsParams::from_grads(grads, &self.model);
+        let grad_norm = clip_grad_norm::<B, _>(&mut grads, &self.model, self.cfg.grad_clip);
+        let model = self.model.clone();
+        self.model = self.optim.step(self.cfg.learning_rate, model, grads);
+        self.step += 1;
+        if self.step <= self.cfg.ema_after {
+            self.ema = self.model.valid();
+        } else if self.step % self.cfg.ema_every == 0 {
+            self.ema_updates += 1;
+            let warm = 1.0 - (1.0 + self.ema_updates as f64).powf(-2.0 / 3.0);
+            self.ema = ema_update(self.ema.clone(), &self.model.valid(), warm.clamp(0.0, self.cfg.ema_decay));
+        }
+        let v = |t: Tensor<B, 1>| t.into_scalar().elem::<f32>();
+        StepLosses {
+            total: v(losses.total),
+            vdm: v(losses.vdm),
+            ssl: v(losses.ssl),
+            norm: v(losses.norm),
+            align: v(losses.align),
+            grad_norm,
+        }
+    }
+
+    /// The EMA model's loss on `batch` at the timesteps `ts`, without a step (for validation),
+    /// with noise drawn from `seed` so repeated validations are comparable.
+    pub fn evaluate(&self, batch: &Batch<B::InnerBackend>, ts: &[i64], seed: u64) -> StepLosses {
+        let l = self.ema.loss_at(batch, &self.schedule, &mut Noise::new(seed), ts);
+        let v = |t: Tensor<B::InnerBackend, 1>| t.into_scalar().elem::<f32>();
+        StepLosses {
+            total: v(l.total),
+            vdm: v(l.vdm),
+            ssl: v(l.ssl),
+            norm: v(l.norm),
+            align: v(l.align),
+            grad_norm: 0.0,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::TestBackend;
+    use crate::config::SimulatorConfig;
+    use burn::backend::Autodiff;
+    use burn::tensor::Distribution;
+
+    type AB = Autodiff<TestBackend>;
+
+    fn batch<Bk: Backend>(cfg: &SimulatorConfig, b: usize, device: &Device<Bk>) -> Batch<Bk> {
+        let t = cfg.history + cfg.horizon;
+        let s = cfg.image_size;
+        Bk::seed(device, 11);
+        Batch {
+            frames: Tensor::random([b, t, 3, s, s], Distribution::Uniform(-1.0, 1.0), device),
+            signals: cfg
+                .modalities
+                .iter()
+                .map(|m| Tensor::random([b, t, m.frame_dim()], Distribution::Normal(0.0, 1.0), device))
+                .collect(),
+            present: Tensor::<Bk, 2, Bool>::from_bool(
+                TensorData::new(vec![true; b * cfg.modalities.len()], [b, cfg.modalities.len()]),
+                device,
+            ),
+        }
+    }
+
+    #[test]
+    fn clipping_bounds_the_global_norm() {
+        let cfg = SimulatorConfig::preset("tiny").unwrap();
+        let device = Default::default();
+        let model = cfg.init::<AB>(&device).fork(&device);
+        let b = batch::<AB>(&cfg, 2, &device);
+        let loss = model.loss(&b, &Schedule::cosine(1000), &mut Noise::new(1));
+        let mut grads = GradientsParams::from_grads((loss.total * 1000.0).backward(), &model);
+        let before = clip_grad_norm::<AB, _>(&mut grads, &model, 0.5);
+        assert!(before > 0.5, "a large loss has a large gradient ({before})");
+        let after = clip_grad_norm::<AB, _>(&mut grads, &model, 0.5);
+        assert!((after - 0.5).abs() < 1e-3, "after clipping the norm is 0.5, got {after}");
+    }
+
+    #[test]
+    fn ema_moves_towards_the_online_weights() {
+        let cfg = SimulatorConfig::preset("tiny").unwrap();
+        let d = Default::default();
+        let a = cfg.init::<TestBackend>(&d).fork(&d);
+        let b = cfg.init::<TestBackend>(&d).fork(&d);
+        let w = |m: &Simulator<TestBackend>| m.unet.conv_in.weight.val();
+        let blended = ema_update(a.clone(), &b, 0.9);
+        let want = w(&a) * 0.9 + w(&b) * 0.1;
+        assert!((w(&blended) - want).abs().max().into_scalar() < 1e-6);
+    }
+
+    /// A smooth clip: a pattern drifting across frames, and signals that vary with time.
+    fn smooth_clip(cfg: &SimulatorConfig, device: &Device<AB>) -> Batch<AB> {
+        let (t, s) = (cfg.history + cfg.horizon, cfg.image_size);
+        let mut px = Vec::with_capacity(t * 3 * s * s);
+        for f in 0..t {
+            for c in 0..3 {
+                for y in 0..s {
+                    for x in 0..s {
+                        px.push(((x as f32 * 0.4 + y as f32 * 0.25 + f as f32 * 0.6 + c as f32).sin()) * 0.8);
+                    }
+                }
+            }
+        }
+        let frames = Tensor::from_data(TensorData::new(px, [1, t, 3, s, s]), device);
+        let signals = cfg
+            .modalities
+            .iter()
+            .map(|m| {
+                let d = m.frame_dim();
+                let v: Vec<f32> =
+                    (0..t * d).map(|k| ((k % d) as f32 * 0.37 + (k / d) as f32 * 0.5).sin()).collect();
+                Tensor::from_data(TensorData::new(v, [1, t, d]), device)
+            })
+            .collect();
+        let m = cfg.modalities.len();
+        Batch { frames, signals, present: Tensor::from_bool(TensorData::new(vec![true; m], [1, m]), device) }
+    }
+
+    #[test]
+    fn the_tiny_preset_overfits_one_clip() {
+        let cfg = SimulatorConfig::preset("tiny").unwrap();
+        let device = Default::default();
+        let b = smooth_clip(&cfg, &device);
+        let opt = OptimConfig {
+            learning_rate: 5e-3,
+            modality_dropout: 0.0,
+            all_dropout: 0.0,
+            ..Default::default()
+        };
+        let mut trainer = Trainer::<AB>::new(cfg.init(&device), opt, 0);
+        // Measured on a fixed grid of timesteps and noise, so the two numbers compare.
+        let grid: Vec<i64> = (0..10).map(|i| 50 + 100 * i).collect();
+        let measure = |t: &Trainer<AB>| -> f32 {
+            let m = t.model.valid();
+            let clip = Batch {
+                frames: b.frames.clone().inner(),
+                signals: b.signals.iter().map(|s| s.clone().inner()).collect(),
+                present: b.present.clone().inner(),
+            };
+            grid.iter()
+                .map(|&ts| m.loss_at(&clip, &t.schedule, &mut Noise::new(9), &[ts]).total.into_scalar())
+                .sum::<f32>()
+                / grid.len() as f32
+        };
+        let first = measure(&trainer);
+        for _ in 0..500 {
+            trainer.step(&b);
+        }
+        let last = measure(&trainer);
+        assert!(last < first / 10.0, "loss {first} → {last}");
+    }
+}
