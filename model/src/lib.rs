@@ -20,6 +20,7 @@ pub mod frame_encoder;
 pub mod fusion;
 pub mod interaction;
 pub mod layers;
+pub mod metrics;
 pub mod simulator;
 pub mod training;
 pub mod video;

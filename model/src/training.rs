@@ -111,6 +111,22 @@ pub fn ema_update<B: Backend, M: Module<B>>(ema: M, online: &M, decay: f64) -> M
     ema.map(&mut Blend { path: Vec::new(), online: c.out, decay })
 }
 
+/// Marks every float parameter as trainable.
+struct RequireGrad;
+
+impl<B: Backend> ModuleMapper<B> for RequireGrad {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<B, D>>) -> Param<Tensor<B, D>> {
+        param.set_require_grad(true)
+    }
+}
+
+/// A simulator ready to train: every parameter trainable but the frozen frame encoder's.
+pub fn trainable<B: AutodiffBackend>(model: Simulator<B>) -> Simulator<B> {
+    let mut model = model.map(&mut RequireGrad);
+    model.frame_encoder = model.frame_encoder.no_grad();
+    model
+}
+
 /// Sums `|g|²` of every parameter's gradient.
 struct GradNorm<'g, B: AutodiffBackend> {
     grads: &'g GradientsParams,
@@ -197,8 +213,7 @@ impl<B: AutodiffBackend> Trainer<B> {
     pub fn new(model: Simulator<B>, cfg: OptimConfig, seed: u64) -> Self {
         // Initialise every parameter once, so the EMA copy shares values and ids.
         let device = model.devices().first().cloned().expect("a device");
-        let mut model = model.fork(&device);
-        model.frame_encoder = model.frame_encoder.no_grad();
+        let model = trainable(model.fork(&device));
         let ema = model.valid();
         let optim = AdamConfig::new()
             .with_beta_1(cfg.beta1)

@@ -36,6 +36,12 @@ pub enum Command {
     Prepare(PrepareArgs),
     /// Print a recording's or clip dataset's streams and check them
     Inspect(InspectArgs),
+    /// Pretrain the frame encoder (z_x) as an autoencoder on a clip dataset's frames
+    TrainFrames(TrainFramesArgs),
+    /// Train the simulator on a clip dataset
+    Train(TrainArgs),
+    /// Print a preset's parameter count and FLOPs per denoising step
+    ModelInfo(ModelInfoArgs),
     /// Run one service process (the supervisor starts these)
     Service(ServiceArgs),
     /// Measure the transport or the model
@@ -233,4 +239,57 @@ pub struct PrepareArgs {
 pub struct InspectArgs {
     /// A recording (`.hdf5`) or a clip dataset
     pub file: PathBuf,
+}
+
+#[derive(Debug, Args)]
+pub struct TrainFramesArgs {
+    /// The clip dataset
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Where to write `frame_encoder.safetensors`
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The model preset whose frame encoder to train
+    #[arg(long, default_value = "small")]
+    pub preset: String,
+    #[arg(long, default_value_t = 300)]
+    pub steps: usize,
+    #[arg(long, default_value_t = 32)]
+    pub batch_size: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    pub learning_rate: f64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// `cpu`, `cuda` or `cuda:N`
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+}
+
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// The training configuration (TOML: preset, steps, batch size, optimizer, model overrides)
+    #[arg(long)]
+    pub config: PathBuf,
+    /// The clip dataset
+    #[arg(long)]
+    pub data: PathBuf,
+    /// The checkpoint directory to write (and resume from)
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Continue from the checkpoint in `--out`
+    #[arg(long)]
+    pub resume: bool,
+    /// `cpu`, `cuda` or `cuda:N`
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+}
+
+#[derive(Debug, Args)]
+pub struct ModelInfoArgs {
+    /// `tiny`, `small` or `paper`
+    #[arg(long, default_value = "paper")]
+    pub preset: String,
+    /// Print JSON with `params` and `flops_per_step`
+    #[arg(long)]
+    pub json: bool,
 }

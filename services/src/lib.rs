@@ -12,6 +12,8 @@
 //! - [`bench`]: `mmsim bench`.
 //! - [`cli`], [`commands`]: the command line and what each subcommand does.
 
+pub mod backend;
+pub mod batches;
 pub mod bench;
 pub mod cli;
 pub mod commands;
@@ -20,7 +22,9 @@ pub mod doctor;
 pub mod geometry;
 pub mod pipeline_file;
 pub mod plan;
+pub mod plot;
 pub mod run_dir;
 pub mod service;
 pub mod supervisor;
+pub mod train;
 pub mod transport;

@@ -1,6 +1,7 @@
 //! What each `mmsim` subcommand does. `main` parses the command line and calls [`run`].
 
-mod data;
+pub(crate) mod data;
+mod model;
 mod runtime;
 
 use std::process::ExitCode;
@@ -21,6 +22,9 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
         Command::Synth(args) => data::synth(args),
         Command::Prepare(args) => data::prepare(args),
         Command::Inspect(args) => data::inspect(args),
+        Command::TrainFrames(args) => model::train_frames(args),
+        Command::Train(args) => model::train(args),
+        Command::ModelInfo(args) => model::info(args),
         Command::Service(args) => runtime::service(args),
         Command::Bench(BenchCommand::Transport(args)) => crate::bench::transport::run(args),
         Command::Bench(BenchCommand::TransportPeer(args)) => crate::bench::transport::peer(args),

@@ -1,0 +1,90 @@
+//! Choosing the backend at run time: `--device cpu` runs on burn-flex (the CPU backend chosen
+//! by measurement, `docs/BENCHMARKS.md`), `--device cuda[:N]` on burn-cuda when the binary was
+//! built with `--features cuda`.
+
+use std::fmt;
+use std::str::FromStr;
+
+use burn::backend::{Autodiff, Flex};
+use burn::tensor::backend::{AutodiffBackend, Backend};
+
+/// The CPU backend.
+pub type Cpu = Flex;
+
+#[cfg(feature = "cuda")]
+pub type Gpu = burn::backend::Cuda;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DeviceSpec {
+    Cpu,
+    Cuda(usize),
+}
+
+impl FromStr for DeviceSpec {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "cpu" => Ok(Self::Cpu),
+            "cuda" => Ok(Self::Cuda(0)),
+            _ => s
+                .strip_prefix("cuda:")
+                .and_then(|n| n.parse().ok())
+                .map(Self::Cuda)
+                .ok_or_else(|| format!("unknown device `{s}`; expected cpu, cuda or cuda:N")),
+        }
+    }
+}
+
+impl fmt::Display for DeviceSpec {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Cpu => f.write_str("cpu"),
+            Self::Cuda(n) => write!(f, "cuda:{n}"),
+        }
+    }
+}
+
+/// Work that runs on any inference backend.
+pub trait OnBackend {
+    type Output;
+    fn run<B: Backend>(self, device: B::Device) -> Self::Output;
+}
+
+/// Work that runs on any training (autodiff) backend.
+pub trait OnAutodiff {
+    type Output;
+    fn run<B: AutodiffBackend>(self, device: B::Device) -> Self::Output;
+}
+
+#[derive(Debug, thiserror::Error)]
+#[error("device `{0}` needs a build with `--features cuda`; this `mmsim` was built for the CPU only")]
+pub struct NoCuda(pub DeviceSpec);
+
+pub fn dispatch<W: OnBackend>(spec: DeviceSpec, work: W) -> Result<W::Output, NoCuda> {
+    match spec {
+        DeviceSpec::Cpu => Ok(work.run::<Cpu>(Default::default())),
+        #[cfg(feature = "cuda")]
+        DeviceSpec::Cuda(n) => Ok(work.run::<Gpu>(burn::backend::cuda::CudaDevice::new(n))),
+        #[cfg(not(feature = "cuda"))]
+        DeviceSpec::Cuda(_) => Err(NoCuda(spec)),
+    }
+}
+
+pub fn dispatch_autodiff<W: OnAutodiff>(spec: DeviceSpec, work: W) -> Result<W::Output, NoCuda> {
+    match spec {
+        DeviceSpec::Cpu => Ok(work.run::<Autodiff<Cpu>>(Default::default())),
+        #[cfg(feature = "cuda")]
+        DeviceSpec::Cuda(n) => Ok(work.run::<Autodiff<Gpu>>(burn::backend::cuda::CudaDevice::new(n))),
+        #[cfg(not(feature = "cuda"))]
+        DeviceSpec::Cuda(_) => Err(NoCuda(spec)),
+    }
+}
+
+/// The conv mode and precision that pay on a device (measured: `docs/BENCHMARKS.md`).
+pub fn fast_settings(spec: DeviceSpec) -> (model::layers::ConvMode, model::layers::Compute) {
+    match spec {
+        DeviceSpec::Cpu => (model::layers::ConvMode::Native, model::layers::Compute::F32),
+        DeviceSpec::Cuda(_) => (model::layers::ConvMode::Gemm, model::layers::Compute::Bf16),
+    }
+}

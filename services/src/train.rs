@@ -1,0 +1,421 @@
+//! `mmsim train` and `mmsim train-frames`: the training loops around the model crate's
+//! trainer, with progress bars, a CSV loss log, a PNG loss curve and resumable checkpoints.
+//!
+//! Checkpoint directory:
+//! - `config.json` and one safetensors file per part: the EMA weights, which the services load;
+//! - `train/`: the online weights (same parts), the optimizer state (`optimizer.mpk`, keyed by
+//!   parameter path in `optimizer_paths.json`), and `state.json` (step, EMA updates);
+//! - `loss.csv`, `loss.png`.
+
+use std::collections::HashMap;
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context as _, Result, bail};
+use burn::module::{AutodiffModule, Module, ParamId};
+use burn::optim::Optimizer;
+use burn::prelude::*;
+use burn::record::{FullPrecisionSettings, NamedMpkFileRecorder, Recorder};
+use burn::tensor::backend::AutodiffBackend;
+use burn_store::ModuleSnapshot;
+use model::checkpoint::{self, Part};
+use model::config::SimulatorConfig;
+use model::frame_encoder::FrameEncoder;
+use model::simulator::Simulator;
+use model::training::{OptimConfig, StepLosses, Trainer};
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::backend::{DeviceSpec, OnAutodiff};
+use crate::batches::{batch, check_compatible};
+use crate::data::clips::{ClipDataset, Split};
+use crate::plot::{Series, line_plot};
+
+/// The training configuration file (TOML).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainFile {
+    /// `tiny`, `small` or `paper`.
+    pub preset: String,
+    pub steps: usize,
+    pub batch_size: usize,
+    #[serde(default)]
+    pub seed: u64,
+    #[serde(default = "default_every")]
+    pub checkpoint_every: usize,
+    #[serde(default = "default_every")]
+    pub validate_every: usize,
+    /// Validation clips (the first of the val split).
+    #[serde(default = "default_val_clips")]
+    pub val_clips: usize,
+    /// A directory written by `mmsim train-frames`, or a safetensors file of a frame encoder.
+    pub frame_encoder: Option<PathBuf>,
+    #[serde(default)]
+    pub optim: OptimConfig,
+    /// Overrides of the preset's model configuration: any of its keys, nested tables merged.
+    #[serde(default)]
+    pub model: toml::Table,
+}
+
+fn default_every() -> usize {
+    250
+}
+fn default_val_clips() -> usize {
+    16
+}
+
+/// Reads a training file and the model configuration it describes.
+pub fn read_config(path: &Path) -> Result<(TrainFile, SimulatorConfig)> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read `{}`", path.display()))?;
+    let file: TrainFile = toml::from_str(&text).map_err(|e| {
+        let line = e.span().map(|r| shared_types::pipeline::line_of(&text, r.start));
+        anyhow::anyhow!(
+            "`{}`{}: {}",
+            path.display(),
+            line.map(|l| format!(" line {l}")).unwrap_or_default(),
+            e.message()
+        )
+    })?;
+    if file.steps == 0 || file.batch_size == 0 {
+        bail!("`{}`: `steps` and `batch_size` must be positive", path.display());
+    }
+    let cfg = model_config(&file.preset, &file.model)
+        .with_context(|| format!("`{}`: `[model]`", path.display()))?;
+    Ok((file, cfg))
+}
+
+/// The preset with `overrides` merged in, checked.
+pub fn model_config(preset: &str, overrides: &toml::Table) -> Result<SimulatorConfig> {
+    let base = SimulatorConfig::preset(preset)?;
+    let mut value = serde_json::to_value(&base)?;
+    let over = serde_json::to_value(overrides)?;
+    merge(&mut value, &over, "")?;
+    let cfg: SimulatorConfig = serde_json::from_value(value).context("an override has the wrong type")?;
+    cfg.check()?;
+    Ok(cfg)
+}
+
+fn merge(base: &mut serde_json::Value, over: &serde_json::Value, at: &str) -> Result<()> {
+    let (Some(b), Some(o)) = (base.as_object_mut(), over.as_object()) else {
+        *base = over.clone();
+        return Ok(());
+    };
+    for (k, v) in o {
+        let path = if at.is_empty() { k.clone() } else { format!("{at}.{k}") };
+        match b.get_mut(k) {
+            Some(slot) if slot.is_object() && v.is_object() => merge(slot, v, &path)?,
+            Some(slot) => *slot = v.clone(),
+            None => {
+                let keys: Vec<&String> = b.keys().collect();
+                bail!("unknown key `{path}`; expected one of {keys:?}");
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Saved beside the online weights to resume.
+#[derive(Debug, Serialize, Deserialize)]
+struct TrainState {
+    step: usize,
+    ema_updates: usize,
+}
+
+type OptimRecord<B> =
+    <burn::optim::adaptor::OptimizerAdaptor<burn::optim::Adam, Simulator<B>, B> as Optimizer<
+        Simulator<B>,
+        B,
+    >>::Record;
+
+const TRAIN_DIR: &str = "train";
+const OPTIMIZER: &str = "optimizer";
+const OPTIMIZER_PATHS: &str = "optimizer_paths.json";
+
+/// Parameter path of every parameter id.
+fn paths_of<B: Backend, M: ModuleSnapshot<B>>(m: &M) -> HashMap<u64, String> {
+    m.collect(None, None, false)
+        .into_iter()
+        .filter_map(|s| s.tensor_id.map(|id| (id.val(), s.full_path())))
+        .collect()
+}
+
+/// What `mmsim train` runs.
+pub struct TrainJob {
+    pub file: TrainFile,
+    pub config: SimulatorConfig,
+    pub data: PathBuf,
+    pub out: PathBuf,
+    pub resume: bool,
+    pub device: DeviceSpec,
+    pub progress: bool,
+}
+
+impl OnAutodiff for TrainJob {
+    type Output = Result<Vec<StepLosses>>;
+
+    fn run<B: AutodiffBackend>(self, device: B::Device) -> Self::Output {
+        train::<B>(self, device)
+    }
+}
+
+fn train<B: AutodiffBackend>(job: TrainJob, device: B::Device) -> Result<Vec<StepLosses>> {
+    let data = ClipDataset::open(&job.data)?;
+    let (conv, compute) = crate::backend::fast_settings(job.device);
+    let cfg = job.config.clone().with_conv(conv, compute);
+    check_compatible(&data, &cfg)?;
+    let train_idx = data.indices(Some(Split::Train));
+    if train_idx.is_empty() {
+        bail!("`{}` has no training clips", job.data.display());
+    }
+    let val_idx: Vec<usize> = data.indices(Some(Split::Val)).into_iter().take(job.file.val_clips).collect();
+    std::fs::create_dir_all(job.out.join(TRAIN_DIR))?;
+
+    let mut sim: Simulator<B> = cfg.init(&device);
+    match &job.file.frame_encoder {
+        Some(p) => {
+            let file = if p.is_dir() { p.join(Part::FrameEncoder.file_name()) } else { p.clone() };
+            sim.frame_encoder = checkpoint::load_module(sim.frame_encoder, &file)?;
+            tracing::info!(file = %file.display(), "frame encoder loaded (frozen)");
+        }
+        None => tracing::warn!(
+            "no `frame_encoder` in the training file: z_x comes from an untrained, frozen encoder; run `mmsim train-frames` first"
+        ),
+    }
+    let mut trainer = Trainer::<B>::new(sim, job.file.optim.clone(), job.file.seed);
+    let train_dir = job.out.join(TRAIN_DIR);
+    if job.resume && train_dir.join("state.json").exists() {
+        resume(&mut trainer, &job.out)?;
+        tracing::info!(step = trainer.step, "resumed");
+    }
+
+    let csv_path = job.out.join("loss.csv");
+    let mut csv = std::fs::OpenOptions::new().create(true).append(true).open(&csv_path)?;
+    if trainer.step == 0 {
+        writeln!(csv, "step,split,total,vdm,ssl,norm,align,grad_norm,seconds")?;
+    }
+    let pb = crate::commands::data::bar(job.file.steps as u64, "training");
+    if !job.progress {
+        pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    pb.set_position(trainer.step as u64);
+    let mut rng = ChaCha8Rng::seed_from_u64(job.file.seed ^ 0xba7c);
+    let mut order: Vec<usize> = Vec::new();
+    let start = Instant::now();
+    let mut history = Vec::new();
+    while trainer.step < job.file.steps {
+        let mut clips = Vec::with_capacity(job.file.batch_size);
+        for _ in 0..job.file.batch_size {
+            if order.is_empty() {
+                order = train_idx.clone();
+                order.shuffle(&mut rng);
+            }
+            clips.push(data.read_normalized(order.pop().expect("refilled"))?);
+        }
+        let present = trainer.dropout_mask(clips.len());
+        let b = batch::<B>(&clips, &trainer.model.config, &present, &device);
+        let l = trainer.step(&b);
+        history.push(l);
+        let secs = start.elapsed().as_secs_f64();
+        writeln!(
+            csv,
+            "{},train,{},{},{},{},{},{},{secs:.1}",
+            trainer.step, l.total, l.vdm, l.ssl, l.norm, l.align, l.grad_norm
+        )?;
+        pb.set_position(trainer.step as u64);
+        pb.set_message(format!("loss {:.3} (vdm {:.4} ssl {:.3})", l.total, l.vdm, l.ssl));
+        if !l.total.is_finite() {
+            bail!("the loss is not finite at step {} ({l:?}); lower the learning rate", trainer.step);
+        }
+        let last = trainer.step == job.file.steps;
+        if !val_idx.is_empty() && (trainer.step % job.file.validate_every == 0 || last) {
+            let v = validate(&trainer, &data, &val_idx, &device)?;
+            writeln!(
+                csv,
+                "{},val,{},{},{},{},{},0,{secs:.1}",
+                trainer.step, v.total, v.vdm, v.ssl, v.norm, v.align
+            )?;
+            tracing::info!(step = trainer.step, val_loss = v.total, "validation");
+        }
+        if trainer.step % job.file.checkpoint_every == 0 || last {
+            save(&trainer, &job.out)?;
+            plot_losses(&csv_path, &job.out.join("loss.png"))?;
+        }
+    }
+    pb.finish_and_clear();
+    Ok(history)
+}
+
+/// The EMA model's loss on the validation clips, at fixed timesteps and noise.
+fn validate<B: AutodiffBackend>(
+    trainer: &Trainer<B>,
+    data: &ClipDataset,
+    idx: &[usize],
+    device: &B::Device,
+) -> Result<StepLosses> {
+    let cfg = &trainer.model.config;
+    let mut sum = StepLosses::default();
+    for (k, chunk) in idx.chunks(4).enumerate() {
+        let clips = chunk.iter().map(|&i| data.read_normalized(i)).collect::<Result<Vec<_>, _>>()?;
+        let present = vec![vec![true; cfg.modalities.len()]; clips.len()];
+        let b = batch::<B::InnerBackend>(&clips, cfg, &present, device);
+        let ts: Vec<i64> =
+            (0..clips.len()).map(|i| ((k * 4 + i) * 97 % trainer.schedule.len()) as i64).collect();
+        let l = trainer.evaluate(&b, &ts, 1234 + k as u64);
+        let w = clips.len() as f32 / idx.len() as f32;
+        sum.total += l.total * w;
+        sum.vdm += l.vdm * w;
+        sum.ssl += l.ssl * w;
+        sum.norm += l.norm * w;
+        sum.align += l.align * w;
+    }
+    Ok(sum)
+}
+
+fn save<B: AutodiffBackend>(trainer: &Trainer<B>, out: &Path) -> Result<()> {
+    let mut ema = trainer.ema.clone();
+    ema.config = trainer.model.config.clone();
+    ema.save(out)?;
+    let online = trainer.model.valid();
+    online.save(&out.join(TRAIN_DIR))?;
+    let recorder = NamedMpkFileRecorder::<FullPrecisionSettings>::new();
+    recorder
+        .record(trainer.optim.to_record(), out.join(TRAIN_DIR).join(OPTIMIZER))
+        .map_err(|e| anyhow::anyhow!("cannot save the optimizer state: {e}"))?;
+    let paths = paths_of::<B, _>(&trainer.model);
+    std::fs::write(out.join(TRAIN_DIR).join(OPTIMIZER_PATHS), serde_json::to_string(&paths)?)?;
+    let state = TrainState { step: trainer.step, ema_updates: trainer.ema_updates };
+    std::fs::write(out.join(TRAIN_DIR).join("state.json"), serde_json::to_string_pretty(&state)?)?;
+    Ok(())
+}
+
+fn resume<B: AutodiffBackend>(trainer: &mut Trainer<B>, out: &Path) -> Result<()> {
+    let train_dir = out.join(TRAIN_DIR);
+    let device = trainer.model.devices().first().cloned().expect("a device");
+    let state: TrainState = serde_json::from_str(&std::fs::read_to_string(train_dir.join("state.json"))?)?;
+    let cfg = trainer.model.config.clone();
+    let parts = Part::all(&cfg.modalities);
+    let online = Simulator::<B::InnerBackend>::load_parts_into(cfg.init(&device), &train_dir, &parts)?;
+    let ema = Simulator::<B::InnerBackend>::load_parts_into(cfg.init(&device), out, &parts)?;
+    let model = model::training::trainable(Simulator::<B>::from_inner(online).fork(&device));
+    // The optimizer state is keyed by parameter id; ids are new after loading, paths are not.
+    let recorder = NamedMpkFileRecorder::<FullPrecisionSettings>::new();
+    let record: OptimRecord<B> = recorder.load(train_dir.join(OPTIMIZER), &device).map_err(|e| {
+        anyhow::anyhow!("cannot load the optimizer state `{}`: {e}", train_dir.join(OPTIMIZER).display())
+    })?;
+    let old_paths: HashMap<u64, String> =
+        serde_json::from_str(&std::fs::read_to_string(train_dir.join(OPTIMIZER_PATHS))?)?;
+    let new_ids: HashMap<String, u64> = paths_of::<B, _>(&model).into_iter().map(|(id, p)| (p, id)).collect();
+    let rekeyed: OptimRecord<B> = record
+        .into_iter()
+        .filter_map(|(old, v)| {
+            old_paths.get(&old.val()).and_then(|p| new_ids.get(p)).map(|new| (ParamId::from(*new), v))
+        })
+        .collect();
+    trainer.optim =
+        std::mem::replace(&mut trainer.optim, burn::optim::AdamConfig::new().init()).load_record(rekeyed);
+    trainer.model = model;
+    trainer.ema = ema;
+    trainer.step = state.step;
+    trainer.ema_updates = state.ema_updates;
+    Ok(())
+}
+
+/// Redraws the loss curve from the CSV log.
+pub fn plot_losses(csv: &Path, png: &Path) -> Result<()> {
+    let text = std::fs::read_to_string(csv)?;
+    let (mut train, mut val, mut vdm) = (Vec::new(), Vec::new(), Vec::new());
+    for line in text.lines().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        if f.len() < 4 {
+            continue;
+        }
+        let (Ok(step), Ok(total), Ok(v)) = (f[0].parse::<f64>(), f[2].parse::<f64>(), f[3].parse::<f64>())
+        else {
+            continue;
+        };
+        if f[1] == "val" {
+            val.push((step, total));
+        } else {
+            train.push((step, total));
+            vdm.push((step, v * 10.0));
+        }
+    }
+    // Smooth the per-step training loss over a window so its trend shows.
+    let window = (train.len() / 50).max(1);
+    let smooth = |v: &[(f64, f64)]| -> Vec<(f64, f64)> {
+        v.chunks(window)
+            .map(|c| (c[c.len() - 1].0, c.iter().map(|p| p.1).sum::<f64>() / c.len() as f64))
+            .collect()
+    };
+    let series = [
+        Series { label: "train loss", points: smooth(&train) },
+        Series { label: "train 10 L_VDM", points: smooth(&vdm) },
+        Series { label: "val loss (EMA)", points: val },
+    ];
+    line_plot(png, "mmsim training loss", "step", &series, true)?;
+    Ok(())
+}
+
+/// `mmsim train-frames`: pretrains the frame encoder as an autoencoder on the dataset's frames.
+pub struct FramesJob {
+    pub data: PathBuf,
+    pub out: PathBuf,
+    pub preset: String,
+    pub steps: usize,
+    pub batch_size: usize,
+    pub learning_rate: f64,
+    pub seed: u64,
+    pub progress: bool,
+}
+
+impl OnAutodiff for FramesJob {
+    type Output = Result<(f32, f32)>;
+
+    fn run<B: AutodiffBackend>(self, device: B::Device) -> Self::Output {
+        let cfg = SimulatorConfig::preset(&self.preset)?;
+        let data = ClipDataset::open(&self.data)?;
+        check_compatible(&data, &cfg)?;
+        let idx = data.indices(Some(Split::Train));
+        if idx.is_empty() {
+            bail!("`{}` has no training clips", self.data.display());
+        }
+        B::seed(&device, self.seed);
+        let mut fe: FrameEncoder<B> = cfg.frame_encoder.init(&device).fork(&device);
+        let mut optim = burn::optim::AdamConfig::new().init::<B, FrameEncoder<B>>();
+        let mut rng = ChaCha8Rng::seed_from_u64(self.seed);
+        let s = cfg.image_size;
+        let pb = crate::commands::data::bar(self.steps as u64, "frame encoder");
+        if !self.progress {
+            pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+        }
+        let (mut first, mut last) = (f32::NAN, f32::NAN);
+        let t = cfg.history + cfg.horizon;
+        for step in 0..self.steps {
+            let mut px = Vec::new();
+            for _ in 0..self.batch_size {
+                let clip = data.read(idx[rng.random_range(0..idx.len())])?;
+                let f = rng.random_range(0..t);
+                let n = 3 * s * s;
+                px.extend(crate::batches::pixels_to_unit(&clip.frames[f * n..(f + 1) * n]));
+            }
+            let x = Tensor::<B, 4>::from_data(TensorData::new(px, [self.batch_size, 3, s, s]), &device);
+            let loss = fe.reconstruction_loss(x);
+            let v = loss.clone().into_scalar().elem::<f32>();
+            if step == 0 {
+                first = v;
+            }
+            last = v;
+            let grads = burn::optim::GradientsParams::from_grads(loss.backward(), &fe);
+            fe = optim.step(self.learning_rate, fe, grads);
+            pb.set_position(step as u64 + 1);
+            pb.set_message(format!("reconstruction {v:.4}"));
+        }
+        pb.finish_and_clear();
+        std::fs::create_dir_all(&self.out)?;
+        checkpoint::save_module(&fe.valid(), &self.out.join(Part::FrameEncoder.file_name()))?;
+        Ok((first, last))
+    }
+}
