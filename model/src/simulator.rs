@@ -100,71 +100,21 @@ impl<B: Backend> Simulator<B> {
     }
 
     /// `z_x` of frames from the frozen frame encoder.
-    ///
-    /// # Shapes
-    /// - `frames`: `[B, T, 3, H, W]` → `[B, T, d]`
     pub fn frame_features(&self, frames: Tensor<B, 5>) -> Tensor<B, 3> {
-        let [b, t, c, h, w] = frames.dims();
-        let z = self.frame_encoder.encode(frames.reshape([b * t, c, h, w])).detach();
-        z.reshape([b, t, self.config.feature_dim])
+        frame_features(&self.frame_encoder, &self.config, frames)
     }
 
-    /// Anchoring, fusion and interaction.
-    ///
-    /// # Shapes
-    /// - `features`: `[B, T, M, d]` projected modality features
-    /// - `present`: `[B, M]`
-    /// - `history`: `[B, history, d]`, `z_x` of the context frames
+    /// Anchoring, fusion and interaction (see [`condition`]).
     pub fn condition(
         &self,
         features: Tensor<B, 4>,
         present: Tensor<B, 2, Bool>,
         history: Tensor<B, 3>,
     ) -> Conditioning<B> {
-        let c = &self.config;
-        let [b, t, m, d] = features.dims();
-        let h = c.history;
-        // The anchor averages the context frames the video model sees.
-        let seen = history.clone().slice(s![.., h - c.context_frames..h, ..]);
-        let anchor = anchor(seen);
-        let z = if c.channel_attention {
-            channel_attention(anchor.clone(), features.reshape([b, t * m, d])).reshape([b, t, m, d])
-        } else {
-            features
-        };
-        let fused = self.fusion.forward(z, present);
-        // Context tokens meet their own frame; predicted tokens meet the anchor.
-        let normals = Tensor::cat(vec![history, anchor.reshape([b, 1, d]).expand([b, t - h, d])], 1);
-        let interaction = interact(c.interaction, fused.clone(), normals);
-        let tokens = interaction.clone().slice(s![.., h - c.action_history..t, ..]);
-        Conditioning { tokens, fused, interaction }
+        condition(&self.fusion, &self.config, features, present, history)
     }
 
-    /// The tokens each predicted frame attends to: the history tokens and its own.
-    ///
-    /// # Shapes
-    /// - `tokens`: `[B, h_a + F, d]` → `[B, F, h_a + 1, d]`
-    pub fn tokens_per_frame(&self, tokens: Tensor<B, 3>) -> Tensor<B, 4> {
-        let [b, _, d] = tokens.dims();
-        let (ha, f) = (self.config.action_history, self.config.horizon);
-        let own = tokens.clone().slice(s![.., ha..ha + f, ..]).reshape([b, f, 1, d]);
-        if ha == 0 {
-            return own;
-        }
-        let hist = tokens.slice(s![.., 0..ha, ..]).reshape([b, 1, ha, d]).expand([b, f, ha, d]);
-        Tensor::cat(vec![hist, own], 2)
-    }
-
-    /// The context frames the video model sees: the last `context_frames` of the history.
-    fn seen_context(&self, context: Tensor<B, 5>) -> Tensor<B, 5> {
-        let h = context.dims()[1];
-        context.slice(s![.., h - self.config.context_frames..h, .., .., ..])
-    }
-
-    /// One denoising step's v-prediction.
-    ///
-    /// # Shapes
-    /// - `noisy`: `[B, F, 3, H, W]`, `context`: `[B, history, 3, H, W]`, `tokens`: `[B, h_a + F, d]`
+    /// One denoising step's v-prediction (see [`denoise`]).
     pub fn denoise(
         &self,
         noisy: Tensor<B, 5>,
@@ -172,10 +122,7 @@ impl<B: Backend> Simulator<B> {
         t: &[i64],
         tokens: Tensor<B, 3>,
     ) -> Tensor<B, 5> {
-        let device = noisy.device();
-        let tv: Vec<f32> = t.iter().map(|&x| x as f32).collect();
-        let t = Tensor::<B, 1>::from_floats(tv.as_slice(), &device);
-        self.unet.forward(noisy, self.seen_context(context), t, self.tokens_per_frame(tokens))
+        denoise(&self.unet, &self.config, noisy, context, t, tokens)
     }
 
     /// `L = λ1 L_VDM + λ2 L_SSL + λ3 L_NORM`, plus a baseline's alignment loss (§2.3), at
@@ -251,11 +198,7 @@ impl<B: Backend> Simulator<B> {
         Losses { total, vdm, ssl, norm, align }
     }
 
-    /// Samples the predicted frames of a clip.
-    ///
-    /// # Shapes
-    /// - `context`: `[B, history, 3, H, W]` in [-1, 1], `tokens`: `[B, h_a + F, d]`
-    /// - output: `[B, F, 3, H, W]` in [-1, 1]
+    /// Samples the predicted frames of a clip (see [`sample_clip`]).
     pub fn sample(
         &self,
         context: Tensor<B, 5>,
@@ -264,13 +207,112 @@ impl<B: Backend> Simulator<B> {
         cfg: SamplerConfig,
         noise: &mut Noise,
     ) -> Tensor<B, 5> {
-        let [b, _, _, h, w] = context.dims();
-        let device = context.device();
-        let f = self.config.horizon;
-        sample(schedule, cfg, [b, f, 3, h, w], noise, &device, |x, t| {
-            self.denoise(x, context.clone(), &vec![t; b], tokens.clone())
-        })
+        sample_clip(&self.unet, &self.config, context, tokens, schedule, cfg, noise)
     }
+}
+
+// The stages below are free functions of the parts they use, so each service holds only its
+// own part: fusion the frame encoder and fusion, the sampler the UNet.
+
+/// `z_x` of frames from the frozen frame encoder.
+///
+/// # Shapes
+/// - `frames`: `[B, T, 3, H, W]` → `[B, T, d]`
+pub fn frame_features<B: Backend>(
+    fe: &FrameEncoder<B>,
+    c: &SimulatorConfig,
+    frames: Tensor<B, 5>,
+) -> Tensor<B, 3> {
+    let [b, t, ch, h, w] = frames.dims();
+    let z = fe.encode(frames.reshape([b * t, ch, h, w])).detach();
+    z.reshape([b, t, c.feature_dim])
+}
+
+/// Anchoring, fusion and interaction.
+///
+/// # Shapes
+/// - `features`: `[B, T, M, d]` projected modality features
+/// - `present`: `[B, M]`
+/// - `history`: `[B, history, d]`, `z_x` of the context frames
+pub fn condition<B: Backend>(
+    fusion: &Fusion<B>,
+    c: &SimulatorConfig,
+    features: Tensor<B, 4>,
+    present: Tensor<B, 2, Bool>,
+    history: Tensor<B, 3>,
+) -> Conditioning<B> {
+    let [b, t, m, d] = features.dims();
+    let h = c.history;
+    // The anchor averages the context frames the video model sees.
+    let seen = history.clone().slice(s![.., h - c.context_frames..h, ..]);
+    let anchor = anchor(seen);
+    let z = if c.channel_attention {
+        channel_attention(anchor.clone(), features.reshape([b, t * m, d])).reshape([b, t, m, d])
+    } else {
+        features
+    };
+    let fused = fusion.forward(z, present);
+    // Context tokens meet their own frame; predicted tokens meet the anchor.
+    let normals = Tensor::cat(vec![history, anchor.reshape([b, 1, d]).expand([b, t - h, d])], 1);
+    let interaction = interact(c.interaction, fused.clone(), normals);
+    let tokens = interaction.clone().slice(s![.., h - c.action_history..t, ..]);
+    Conditioning { tokens, fused, interaction }
+}
+
+/// The tokens each predicted frame attends to: the history tokens and its own.
+///
+/// # Shapes
+/// - `tokens`: `[B, h_a + F, d]` → `[B, F, h_a + 1, d]`
+pub fn tokens_per_frame<B: Backend>(c: &SimulatorConfig, tokens: Tensor<B, 3>) -> Tensor<B, 4> {
+    let [b, _, d] = tokens.dims();
+    let (ha, f) = (c.action_history, c.horizon);
+    let own = tokens.clone().slice(s![.., ha..ha + f, ..]).reshape([b, f, 1, d]);
+    if ha == 0 {
+        return own;
+    }
+    let hist = tokens.slice(s![.., 0..ha, ..]).reshape([b, 1, ha, d]).expand([b, f, ha, d]);
+    Tensor::cat(vec![hist, own], 2)
+}
+
+/// One denoising step's v-prediction; the model sees the last `context_frames` of the history.
+///
+/// # Shapes
+/// - `noisy`: `[B, F, 3, H, W]`, `context`: `[B, history, 3, H, W]`, `tokens`: `[B, h_a + F, d]`
+pub fn denoise<B: Backend>(
+    unet: &UNet3d<B>,
+    c: &SimulatorConfig,
+    noisy: Tensor<B, 5>,
+    context: Tensor<B, 5>,
+    t: &[i64],
+    tokens: Tensor<B, 3>,
+) -> Tensor<B, 5> {
+    let device = noisy.device();
+    let tv: Vec<f32> = t.iter().map(|&x| x as f32).collect();
+    let t = Tensor::<B, 1>::from_floats(tv.as_slice(), &device);
+    let h = context.dims()[1];
+    let seen = context.slice(s![.., h - c.context_frames..h, .., .., ..]);
+    unet.forward(noisy, seen, t, tokens_per_frame(c, tokens))
+}
+
+/// Samples the predicted frames of a clip.
+///
+/// # Shapes
+/// - `context`: `[B, history, 3, H, W]` in [-1, 1], `tokens`: `[B, h_a + F, d]`
+/// - output: `[B, F, 3, H, W]` in [-1, 1]
+pub fn sample_clip<B: Backend>(
+    unet: &UNet3d<B>,
+    c: &SimulatorConfig,
+    context: Tensor<B, 5>,
+    tokens: Tensor<B, 3>,
+    schedule: &Schedule,
+    cfg: SamplerConfig,
+    noise: &mut Noise,
+) -> Tensor<B, 5> {
+    let [b, _, _, h, w] = context.dims();
+    let device = context.device();
+    sample(schedule, cfg, [b, c.horizon, 3, h, w], noise, &device, |x, t| {
+        denoise(unet, c, x, context.clone(), &vec![t; b], tokens.clone())
+    })
 }
 
 /// InfoNCE between action features and frame features of the same frame (in-batch negatives),

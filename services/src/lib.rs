@@ -23,6 +23,8 @@ pub mod geometry;
 pub mod pipeline_file;
 pub mod plan;
 pub mod plot;
+pub mod record;
+pub mod report;
 pub mod run_dir;
 pub mod service;
 pub mod supervisor;

@@ -55,7 +55,7 @@ fn resolve_paths(p: &mut Pipeline, base: &Path) {
         resolve(base, path);
     }
     for s in &mut p.services {
-        for path in [&mut s.binary, &mut s.checkpoint, &mut s.output].into_iter().flatten() {
+        for path in [&mut s.binary, &mut s.checkpoint, &mut s.output, &mut s.replay].into_iter().flatten() {
             resolve(base, path);
         }
     }

@@ -86,6 +86,10 @@ pub enum PlanError {
     NeedsGeometry { topic: String, service: String },
     #[error("topic `{topic}` has {n} subscribers; at most {MAX_CONSUMERS} are supported")]
     TooManyConsumers { topic: String, n: usize },
+    #[error(
+        "topic `{topic}` (published by `{service}`) needs the model's feature width; set `[run].checkpoint`"
+    )]
+    NeedsCheckpoint { topic: String, service: String },
     #[error("`{service}` publishes `{topic}`, which is not a {kind} output")]
     WrongOutput { service: String, topic: String, kind: &'static str },
 }
@@ -211,6 +215,9 @@ fn output_shapes(
                     topic: t.clone(),
                     kind: s.kind.name(),
                 };
+                if matches!(kind, TopicKind::Feature(_) | TopicKind::Condition) && g.feature_dim == 0 {
+                    return Err(PlanError::NeedsCheckpoint { topic: t.clone(), service: s.name.clone() });
+                }
                 let (dtype, n) = match (s.kind, kind) {
                     (ServiceKind::Ingest, TopicKind::Sensor(m)) => (DType::F32, g.frames() * m.frame_dim()),
                     (ServiceKind::Ingest, TopicKind::VideoContext) => {

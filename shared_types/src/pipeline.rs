@@ -101,6 +101,10 @@ pub struct ServiceSection {
     pub interval_ms: Option<u64>,
     /// Recorder: the MCAP file to write.
     pub output: Option<PathBuf>,
+    /// Ingest: stream the split this many times, each pass started by the robustness driver.
+    pub passes: Option<u32>,
+    /// Ingest: publish a recorded MCAP file instead of the clip dataset (`mmsim replay`).
+    pub replay: Option<PathBuf>,
 }
 
 fn default_true() -> bool {
@@ -285,6 +289,8 @@ pub struct ServiceConfig {
     pub count: u64,
     pub interval_ms: u64,
     pub output: Option<PathBuf>,
+    pub passes: u32,
+    pub replay: Option<PathBuf>,
     /// Index of the `[[service]]` table in the file, for error locations.
     pub index: usize,
 }
@@ -687,6 +693,9 @@ fn check(raw: &PipelineFile, p: &mut Problems) -> Pipeline {
         }
         let count = s.count.unwrap_or(100);
         range_check(p, &at("count"), count, 1, 100_000_000);
+        if let Some(n) = s.passes {
+            range_check(p, &at("passes"), n, 1, 1000);
+        }
         let interval_ms = s.interval_ms.unwrap_or(0);
         range_check(p, &at("interval_ms"), interval_ms, 0, 3_600_000);
 
@@ -712,6 +721,8 @@ fn check(raw: &PipelineFile, p: &mut Problems) -> Pipeline {
             count,
             interval_ms,
             output: s.output.clone(),
+            passes: s.passes.unwrap_or(1),
+            replay: s.replay.clone(),
             index: i,
         });
     }

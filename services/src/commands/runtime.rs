@@ -201,7 +201,12 @@ pub fn service(args: ServiceArgs) -> Result<ExitCode> {
         ServiceKind::PatternSource => service::pattern::run_source(&ctx)?,
         ServiceKind::Relay => service::pattern::run_relay(&ctx)?,
         ServiceKind::PatternSink => service::pattern::run_sink(&ctx)?,
-        other => bail!("the {other} service is not built yet"),
+        ServiceKind::Ingest => service::ingest::run(&ctx)?,
+        ServiceKind::Encoder => service::encoder::run(&ctx)?,
+        ServiceKind::Fusion => service::fusion::run(&ctx)?,
+        ServiceKind::Sampler => service::sampler::run(&ctx)?,
+        ServiceKind::Scorer => service::scorer::run(&ctx)?,
+        ServiceKind::Recorder => service::recorder::run(&ctx)?,
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -4,7 +4,13 @@
 //! A service waits in one iceoryx2 WaitSet on its inputs' listeners, its control listener (the
 //! supervisor's stop event) and a statistics tick; it never spins.
 
+pub mod encoder;
+pub mod fusion;
+pub mod ingest;
 pub mod pattern;
+pub mod recorder;
+pub mod sampler;
+pub mod scorer;
 
 use std::cell::RefCell;
 use std::collections::VecDeque;
@@ -99,7 +105,7 @@ impl Context {
         let mut subs = Vec::new();
         for t in &self.config.inputs {
             if t == topic::WILDCARD {
-                for spec in self.plan.topics.values().filter(|s| s.name != topic::STATS) {
+                for spec in self.plan.topics.values() {
                     subs.push(AnySubscriber::open(&self.node, spec, spec.slot_of(&self.config.name))?);
                 }
             } else {
@@ -156,6 +162,14 @@ pub struct Inputs {
 }
 
 impl Inputs {
+    /// Whether the supervisor has asked this service to stop (non-blocking), for services that
+    /// loop on their own rather than in [`serve`].
+    pub fn stop_requested(&self) -> bool {
+        let mut stop = false;
+        let _ = self.control.try_wait(|ev| stop |= ev.id.as_value() == EVENT_STOP);
+        stop
+    }
+
     /// Index of the input subscribed to `topic`.
     pub fn index_of(&self, topic: &str) -> Option<usize> {
         self.subs.iter().position(|s| s.topic() == topic)
@@ -317,6 +331,11 @@ pub trait Handler {
         None
     }
 
+    /// Called once a second (with the statistics).
+    fn on_tick(&mut self, _inputs: &Inputs, _outputs: &mut Outputs) -> Result<(), ServiceError> {
+        Ok(())
+    }
+
     /// The service is asked to stop; a last chance to flush.
     fn on_stop(&mut self, _inputs: &Inputs, _outputs: &mut Outputs) -> Result<(), ServiceError> {
         Ok(())
@@ -388,6 +407,7 @@ pub fn serve(inputs: &Inputs, outputs: &mut Outputs, handler: &mut impl Handler)
         }
         if ticked {
             outputs.publish_stats(inputs)?;
+            handler.on_tick(inputs, outputs)?;
         }
         let expired = handler.next_timeout().is_some_and(|t| t.is_zero());
         if (expired || (!any && !ticked && handler.next_timeout().is_some()))

@@ -1,0 +1,149 @@
+//! The run report: a Markdown metric table, PNG strips (context | predicted | truth) per clip,
+//! and the per-frame error drift plot (the paper's "temporal drift" figure).
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use model::metrics::{ClipScores, Estimate, summarize};
+use shared_types::pipeline::Pipeline;
+
+use crate::plot::{Canvas, Series, line_plot};
+use crate::service::scorer::ScoresFile;
+
+/// Strips are written for this many clips at most.
+pub const MAX_STRIPS: usize = 24;
+const SCALE: usize = 4;
+
+/// `strips/clip_<id>.png`: one row of context frames, one of predicted, one of true frames.
+#[allow(clippy::too_many_arguments)]
+pub fn write_strip(
+    dir: &Path,
+    s: &ClipScores,
+    context: Option<&[u8]>,
+    pred: &[u8],
+    truth: &[u8],
+    f: usize,
+    h: usize,
+    w: usize,
+) -> std::io::Result<()> {
+    let strips = dir.join("strips");
+    std::fs::create_dir_all(&strips)?;
+    if std::fs::read_dir(&strips)?.count() >= MAX_STRIPS {
+        return Ok(());
+    }
+    let n = 3 * h * w;
+    let hx = context.map_or(0, |c| c.len() / n);
+    let (cell_w, cell_h) = (w * SCALE + 4, h * SCALE + 4);
+    let label = 96;
+    let cols = f.max(hx);
+    let mut c = Canvas::new(label + cols * cell_w, 3 * cell_h + 16);
+    c.text(
+        2,
+        2,
+        &format!("clip {}  mse {:.4}  psnr {:.1}  {}", s.clip_id, s.mse, s.psnr, s.modalities),
+        [0, 0, 0],
+    );
+    let rows: [(&str, Option<&[u8]>, usize); 3] =
+        [("context", context, hx), ("predicted", Some(pred), f), ("truth", Some(truth), f)];
+    for (r, (name, data, count)) in rows.iter().enumerate() {
+        let y = 16 + r * cell_h;
+        c.text(2, (y + cell_h / 2) as i64, name, [0, 0, 0]);
+        if let Some(d) = data {
+            for k in 0..*count {
+                c.blit_chw(&d[k * n..(k + 1) * n], h, w, label + k * cell_w + 2, y + 2, SCALE);
+            }
+        }
+    }
+    c.save(&strips.join(format!("clip_{}.png", s.clip_id)))
+}
+
+fn row(out: &mut String, name: &str, e: &Estimate) {
+    let _ = writeln!(out, "| {name} | {:.4} | ± {:.4} |", e.mean, e.ci95);
+}
+
+/// `report.md` and `drift.png`.
+pub fn write_report(dir: &Path, file: &ScoresFile, pipeline: &Pipeline) -> std::io::Result<()> {
+    std::fs::create_dir_all(dir)?;
+    let s = &file.summary;
+    let mut out = String::from("# mmsim run report\n\n");
+    let _ = writeln!(
+        out,
+        "{} clips of the `{}` split of `{}`, checkpoint `{}`; metrics on the predicted frames only (the context frames are not scored), 95 % confidence intervals over clips.\n",
+        s.clips,
+        pipeline.run.split,
+        pipeline.run.data.as_ref().map_or("?".into(), |p| p.display().to_string()),
+        pipeline.run.checkpoint.as_ref().map_or("?".into(), |p| p.display().to_string()),
+    );
+    if let Some(sampler) = pipeline.enabled().find(|s| s.kind == shared_types::pipeline::ServiceKind::Sampler)
+    {
+        let _ = writeln!(
+            out,
+            "Sampler: {} with {} steps, seed {}.\n",
+            sampler.sampler.name(),
+            sampler.steps,
+            pipeline.run.seed
+        );
+    }
+    out.push_str("| metric | mean | 95 % CI |\n|---|---|---|\n");
+    row(&mut out, "MSE ↓", &s.mse);
+    row(&mut out, "PSNR ↑ (dB)", &s.psnr);
+    row(&mut out, "SSIM ↑", &s.ssim);
+    if let Some(l) = &s.lpips {
+        row(&mut out, "LPIPS ↓", l);
+    } else {
+        out.push_str("| LPIPS ↓ | not computed | install the weights with `mmsim weights lpips` |\n");
+    }
+    // By the set of modalities that conditioned each clip (a killed encoder shows here).
+    let mut groups: std::collections::BTreeMap<String, Vec<ClipScores>> = Default::default();
+    for c in &file.clips {
+        groups.entry(c.scores.modalities.clone()).or_default().push(c.scores.clone());
+    }
+    if groups.len() > 1 {
+        out.push_str(
+            "\n## By modalities fused\n\n| modalities | clips | MSE | PSNR | SSIM |\n|---|---|---|---|---|\n",
+        );
+        for (m, clips) in &groups {
+            let g = summarize(clips);
+            let _ = writeln!(out, "| {m} | {} | {} | {} | {} |", g.clips, g.mse, g.psnr, g.ssim);
+        }
+    }
+    out.push_str(
+        "\n## Temporal drift (per predicted frame)\n\n| frame | MSE | PSNR | SSIM |\n|---|---|---|---|\n",
+    );
+    for k in 0..s.frame_mse.len() {
+        let _ =
+            writeln!(out, "| {} | {} | {} | {} |", k + 1, s.frame_mse[k], s.frame_psnr[k], s.frame_ssim[k]);
+    }
+    // Latency per stage.
+    let mut stages: std::collections::BTreeMap<String, Vec<f64>> = Default::default();
+    for c in &file.clips {
+        for (k, v) in &c.latency.stages_ms {
+            stages.entry(k.clone()).or_default().push(*v);
+        }
+        stages.entry("end to end".into()).or_default().push(c.latency.end_to_end_ms);
+        stages.entry("overhead (end to end − stages)".into()).or_default().push(c.latency.overhead_ms);
+    }
+    out.push_str("\n## Latency per clip\n\n| stage | p50 ms | p99 ms |\n|---|---|---|\n");
+    for (k, mut v) in stages {
+        v.sort_by(|a, b| a.total_cmp(b));
+        let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+        let _ = writeln!(out, "| {k} | {:.2} | {:.2} |", q(0.5), q(0.99));
+    }
+    out.push_str("\n![temporal drift](drift.png)\n\nStrips (context | predicted | truth): `strips/`.\n");
+    std::fs::write(dir.join("report.md"), out)?;
+    let series = |name: &'static str, v: &[Estimate]| Series {
+        label: name,
+        points: v.iter().enumerate().map(|(k, e)| ((k + 1) as f64, e.mean)).collect(),
+    };
+    let mut lines = vec![
+        series("MSE", &s.frame_mse),
+        series(
+            "1 - SSIM",
+            &s.frame_ssim.iter().map(|e| Estimate { mean: 1.0 - e.mean, ..*e }).collect::<Vec<_>>(),
+        ),
+    ];
+    if let Some(l) = &s.frame_lpips {
+        lines.push(series("LPIPS", l));
+    }
+    line_plot(&dir.join("drift.png"), "temporal drift: error per predicted frame", "frame", &lines, false)
+}

@@ -1,0 +1,189 @@
+//! `ingest`: reads a clip dataset and publishes each clip onto `sensor/<modality>`,
+//! `video/context` and `video/truth`, as fast as the subscribers take them or paced at the
+//! recording's rate (or a multiple of it). A modality the file does not have is not published;
+//! every header says which modalities are.
+//!
+//! With `passes = N` the split is streamed N times (clip ids `pass · 1e6 + index`), each pass
+//! started by a `go-<pass>` file in the run directory: `mmsim robustness` rearranges the
+//! encoders between passes.
+
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+use shared_types::header::FLAG_END_OF_STREAM;
+use shared_types::pipeline::Rate;
+use shared_types::topic::TopicKind;
+use shared_types::{DType, Modality, ModalityMask, Stage, TensorHeader};
+
+use super::{Context, ServiceError};
+use crate::data::clips::{ClipDataset, Split};
+use crate::transport::{AnyPublisher, TensorPublisher, now_ns};
+
+/// Clip ids of pass `p` start at `p · PASS_STRIDE`.
+pub const PASS_STRIDE: u64 = 1_000_000;
+
+/// What ingest published, written to `ingest.json` in the run directory.
+#[derive(Debug, Default, Serialize, Deserialize)]
+pub struct IngestReport {
+    pub clips: Vec<u64>,
+    pub modalities: Vec<Modality>,
+}
+
+/// One clip as ingest publishes it.
+pub struct ClipMessage<'a> {
+    pub clip_id: u64,
+    pub mask: ModalityMask,
+    pub signals: &'a BTreeMap<Modality, Vec<f32>>,
+    /// `[T, 3, H, W]` u8.
+    pub frames: &'a [u8],
+    pub history: usize,
+    pub frames_per_clip: usize,
+    pub height: usize,
+    pub width: usize,
+}
+
+fn send<T: shared_types::Element>(
+    p: &mut TensorPublisher<T>,
+    header: TensorHeader,
+    data: &[T],
+) -> Result<(), ServiceError> {
+    p.publish(header, data)?;
+    Ok(())
+}
+
+/// Publishes one clip on every output it has data for.
+pub fn publish_clip(outputs: &mut super::Outputs, msg: &ClipMessage) -> Result<(), ServiceError> {
+    let started = now_ns();
+    let t = msg.frames_per_clip;
+    let frame = 3 * msg.height * msg.width;
+    for o in 0..outputs.pubs.len() {
+        let topic = outputs.pubs[o].topic().to_string();
+        let (shape, dtype): (Vec<usize>, DType) = match TopicKind::of(&topic) {
+            TopicKind::Sensor(m) if msg.mask.contains(m) => {
+                let mut s = vec![t];
+                s.extend_from_slice(m.frame_shape());
+                (s, DType::F32)
+            }
+            TopicKind::VideoContext => (vec![msg.history, 3, msg.height, msg.width], DType::U8),
+            TopicKind::VideoTruth => (vec![t - msg.history, 3, msg.height, msg.width], DType::U8),
+            _ => continue,
+        };
+        let mut h = TensorHeader::new(msg.clip_id, dtype, &shape);
+        h.modality_mask = msg.mask.bits();
+        h.stamp_started(Stage::Ingest, started);
+        if let TopicKind::Sensor(m) = TopicKind::of(&topic) {
+            h.modality = m.code();
+        }
+        h.stamp_finished(Stage::Ingest, now_ns());
+        match (&mut outputs.pubs[o], TopicKind::of(&topic)) {
+            (AnyPublisher::F32(p), TopicKind::Sensor(m)) => send(p, h, &msg.signals[&m])?,
+            (AnyPublisher::U8(p), TopicKind::VideoContext) => send(p, h, &msg.frames[..msg.history * frame])?,
+            (AnyPublisher::U8(p), TopicKind::VideoTruth) => send(p, h, &msg.frames[msg.history * frame..])?,
+            _ => {
+                return Err(ServiceError::Failed(format!(
+                    "topic `{topic}` has the wrong element type for ingest"
+                )));
+            }
+        }
+        outputs.note_sent(o);
+    }
+    Ok(())
+}
+
+/// Sends end-of-stream on every output.
+pub fn end_streams(outputs: &mut super::Outputs) -> Result<(), ServiceError> {
+    for p in &mut outputs.pubs {
+        match p {
+            AnyPublisher::U8(p) => {
+                let mut h = TensorHeader::new(u64::MAX, DType::U8, &[1]);
+                h.flags = FLAG_END_OF_STREAM;
+                p.publish(h, &[0])?;
+            }
+            AnyPublisher::F32(p) => {
+                let mut h = TensorHeader::new(u64::MAX, DType::F32, &[1]);
+                h.flags = FLAG_END_OF_STREAM;
+                p.publish(h, &[0.0])?;
+            }
+            AnyPublisher::I32(p) => {
+                let mut h = TensorHeader::new(u64::MAX, DType::I32, &[1]);
+                h.flags = FLAG_END_OF_STREAM;
+                p.publish(h, &[0])?;
+            }
+        }
+    }
+    Ok(())
+}
+
+pub fn run(ctx: &Context) -> Result<(), ServiceError> {
+    let run = &ctx.pipeline.run;
+    let path = run.data.clone().ok_or_else(|| ServiceError::Failed("ingest needs `[run].data`".into()))?;
+    let ds = ClipDataset::open(&path).map_err(|e| ServiceError::Failed(e.to_string()))?;
+    let split = Split::from_name(&run.split);
+    let mut idx = ds.indices(split);
+    if let Some(n) = run.clips {
+        idx.truncate(n as usize);
+    }
+    let (inputs, mut outputs) = ctx.ports()?;
+    // Modalities this run publishes: declared as outputs and present in the file.
+    let mut mask = ModalityMask::EMPTY;
+    for p in &outputs.pubs {
+        if let TopicKind::Sensor(m) = TopicKind::of(p.topic()) {
+            if ds.modalities.contains(&m) {
+                mask = mask.with(m);
+            } else {
+                tracing::warn!(topic = p.topic(), "the dataset has no `{m}`; this topic stays silent");
+            }
+        }
+    }
+    ctx.mark_ready()?;
+    outputs.handshake()?;
+    let g = ds.geometry;
+    let mut report = IngestReport { clips: Vec::new(), modalities: mask.iter().collect() };
+    let passes = ctx.config.passes.max(1) as u64;
+    'passes: for pass in 0..passes {
+        if passes > 1 {
+            // Wait for the driver to arrange the encoders for this pass.
+            let go = ctx.run.file(&format!("go-{pass}"));
+            while !go.exists() {
+                if inputs.stop_requested() || ctx.node.wait(Duration::from_millis(20)).is_err() {
+                    break 'passes;
+                }
+            }
+        }
+        let start = Instant::now();
+        let t0 = idx.first().map_or(0.0, |&i| ds.start_time[i]);
+        for &i in &idx {
+            if inputs.stop_requested() || ctx.node.wait(Duration::ZERO).is_err() {
+                break 'passes;
+            }
+            if let Rate::Multiple(x) = ctx.config.rate {
+                let due = start + Duration::from_secs_f64(((ds.start_time[i] - t0) / x).clamp(0.0, 1e6));
+                if ctx.node.wait(due.saturating_duration_since(Instant::now())).is_err() {
+                    break 'passes;
+                }
+            }
+            let clip = ds.read_normalized(i).map_err(|e| ServiceError::Failed(e.to_string()))?;
+            let clip_id = pass * PASS_STRIDE + i as u64;
+            publish_clip(
+                &mut outputs,
+                &ClipMessage {
+                    clip_id,
+                    mask,
+                    signals: &clip.signals,
+                    frames: &clip.frames,
+                    history: g.history,
+                    frames_per_clip: g.frames(),
+                    height: g.height,
+                    width: g.width,
+                },
+            )?;
+            report.clips.push(clip_id);
+        }
+        ctx.run.write_json("ingest.json", &report)?;
+    }
+    end_streams(&mut outputs)?;
+    ctx.run.write_json("ingest.json", &report)?;
+    tracing::info!(clips = report.clips.len(), "ingest done");
+    Ok(())
+}

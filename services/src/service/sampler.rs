@@ -1,0 +1,181 @@
+//! `sampler`: the video UNet and the chosen sampler. Joins each clip's `condition` with its
+//! `video/context`, samples the predicted frames and publishes them as `video/predicted` (u8).
+//! The noise of clip `c` is seeded by `[run].seed` and `c`, so a replay of the same inputs
+//! reproduces the same frames bit for bit.
+
+use std::collections::BTreeMap;
+
+use burn::prelude::*;
+use model::checkpoint::{self, Part};
+use model::config::SimulatorConfig;
+use model::diffusion::{Noise, SamplerConfig, Schedule};
+use model::simulator::sample_clip;
+use model::video::unet::UNet3d;
+use shared_types::topic::TopicKind;
+use shared_types::{DType, Stage, TensorHeader};
+
+use super::encoder::{checkpoint_dir, device_of};
+use super::{Context, Flow, Handler, Inputs, Outputs, ServiceError, serve};
+use crate::backend::{OnBackend, dispatch};
+use crate::batches::{pixels_to_unit, unit_to_pixels};
+use crate::transport::{AnyPublisher, AnySubscriber, now_ns};
+
+pub fn run(ctx: &Context) -> Result<(), ServiceError> {
+    let spec = device_of(ctx)?;
+    dispatch(spec, Job { ctx, spec }).map_err(|e| ServiceError::Failed(e.to_string()))?
+}
+
+/// The seed of clip `clip`'s noise.
+pub fn clip_seed(run_seed: u64, clip: u64) -> u64 {
+    // SplitMix64 of the pair: nearby clip ids give unrelated streams.
+    let mut z = run_seed ^ clip.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+struct Job<'c> {
+    ctx: &'c Context,
+    spec: crate::backend::DeviceSpec,
+}
+
+struct Sampler<B: Backend> {
+    cfg: SimulatorConfig,
+    unet: UNet3d<B>,
+    schedule: Schedule,
+    sampler: SamplerConfig,
+    seed: u64,
+    device: B::Device,
+    condition_input: usize,
+    contexts: BTreeMap<u64, (Vec<u8>, TensorHeader)>,
+    conditions: BTreeMap<u64, (Vec<f32>, TensorHeader)>,
+    ended: bool,
+}
+
+impl OnBackend for Job<'_> {
+    type Output = Result<(), ServiceError>;
+
+    fn run<B: Backend>(self, device: B::Device) -> Self::Output {
+        let ctx = self.ctx;
+        let dir = checkpoint_dir(ctx)?;
+        let fail = |e: checkpoint::CheckpointError| ServiceError::Failed(e.to_string());
+        let (conv, compute) = crate::backend::fast_settings(self.spec);
+        let cfg = checkpoint::load_config(&dir).map_err(fail)?.with_conv(conv, compute);
+        let unet = checkpoint::load_module(cfg.unet.init::<B>(&device), &dir.join(Part::Unet.file_name()))
+            .map_err(fail)?;
+        let (inputs, mut outputs) = ctx.ports()?;
+        let condition_input = inputs
+            .subs
+            .iter()
+            .position(|s| TopicKind::of(s.topic()) == TopicKind::Condition)
+            .ok_or_else(|| ServiceError::Failed("the sampler needs `condition` as an input".into()))?;
+        let mut s = Sampler {
+            schedule: Schedule::cosine(cfg.diffusion.timesteps),
+            sampler: SamplerConfig {
+                kind: ctx.config.sampler,
+                steps: ctx.config.steps as usize,
+                eta: ctx.config.eta,
+            },
+            seed: ctx.pipeline.run.seed,
+            cfg,
+            unet,
+            device,
+            condition_input,
+            contexts: BTreeMap::new(),
+            conditions: BTreeMap::new(),
+            ended: false,
+        };
+        // Warm up with one denoising step on zeros.
+        let (h, sz, k, d) = (s.cfg.history, s.cfg.image_size, s.cfg.condition_tokens(), s.cfg.feature_dim);
+        let warm = SamplerConfig { steps: 1, ..s.sampler };
+        let _ = s.predict(&vec![0u8; h * 3 * sz * sz], &vec![0.0; k * d], 0, warm);
+        ctx.mark_ready()?;
+        outputs.handshake()?;
+        serve(&inputs, &mut outputs, &mut s)
+    }
+}
+
+impl<B: Backend> Sampler<B> {
+    fn predict(&self, context: &[u8], tokens: &[f32], clip: u64, sampler: SamplerConfig) -> Vec<u8> {
+        let c = &self.cfg;
+        let (h, s) = (c.history, c.image_size);
+        let context = Tensor::<B, 5>::from_data(
+            TensorData::new(pixels_to_unit(context), [1, h, 3, s, s]),
+            &self.device,
+        );
+        let tokens = Tensor::<B, 3>::from_data(
+            TensorData::new(tokens.to_vec(), [1, c.condition_tokens(), c.feature_dim]),
+            &self.device,
+        );
+        let mut noise = Noise::new(clip_seed(self.seed, clip));
+        let out = sample_clip(&self.unet, c, context, tokens, &self.schedule, sampler, &mut noise);
+        unit_to_pixels(&out.into_data().convert::<f32>().to_vec::<f32>().expect("f32 data"))
+    }
+
+    fn drain(&mut self, outputs: &mut Outputs) -> Result<(), ServiceError> {
+        let ready: Vec<u64> =
+            self.conditions.keys().filter(|c| self.contexts.contains_key(c)).copied().collect();
+        for clip in ready {
+            let (tokens, ch) = self.conditions.remove(&clip).expect("listed");
+            let (context, xh) = self.contexts.remove(&clip).expect("listed");
+            let started = now_ns();
+            let frames = self.predict(&context, &tokens, clip, self.sampler);
+            let c = &self.cfg;
+            let mut h = TensorHeader::new(clip, DType::U8, &[c.horizon, 3, c.image_size, c.image_size]);
+            h.inherit_stamps(&xh);
+            h.inherit_stamps(&ch);
+            h.modality_mask = ch.modality_mask;
+            h.stamp_started(Stage::Sampler, started);
+            h.stamp_finished(Stage::Sampler, now_ns());
+            let AnyPublisher::U8(p) = &mut outputs.pubs[0] else {
+                return Err(ServiceError::Failed("`video/predicted` must carry u8".into()));
+            };
+            p.publish(h, &frames)?;
+            outputs.note_sent(0);
+            outputs.note_stage(now_ns() - started);
+        }
+        Ok(())
+    }
+}
+
+impl<B: Backend> Handler for Sampler<B> {
+    fn on_input(&mut self, inputs: &Inputs, outputs: &mut Outputs, i: usize) -> Result<Flow, ServiceError> {
+        match &inputs.subs[i] {
+            AnySubscriber::F32(sub) if i == self.condition_input => {
+                while let Some(r) = sub.receive()? {
+                    inputs.note(&r, sub.topic());
+                    let h = *r.header();
+                    if h.is_end_of_stream() {
+                        self.ended = true;
+                    } else {
+                        self.conditions.insert(h.clip_id, (r.payload().to_vec(), h));
+                    }
+                }
+            }
+            AnySubscriber::U8(sub) => {
+                while let Some(r) = sub.receive()? {
+                    inputs.note(&r, sub.topic());
+                    let h = *r.header();
+                    if !h.is_end_of_stream() {
+                        self.contexts.insert(h.clip_id, (r.payload().to_vec(), h));
+                    }
+                }
+            }
+            _ => {
+                return Err(ServiceError::Failed(
+                    "the sampler reads `condition` (f32) and `video/context` (u8)".into(),
+                ));
+            }
+        }
+        self.drain(outputs)?;
+        if self.ended && self.conditions.is_empty() {
+            if let AnyPublisher::U8(p) = &mut outputs.pubs[0] {
+                let mut h = TensorHeader::new(u64::MAX, DType::U8, &[1]);
+                h.flags = shared_types::header::FLAG_END_OF_STREAM;
+                p.publish(h, &[0])?;
+            }
+            return Ok(Flow::Stop);
+        }
+        Ok(Flow::Continue)
+    }
+}

@@ -1,0 +1,187 @@
+//! `scorer`: MSE, PSNR and SSIM of each clip's predicted frames against the true ones (the
+//! context frames are not scored), published per clip on `metrics` (JSON); at the end of the
+//! stream, the aggregate with confidence intervals in `scores.json` and, with `[run].report`,
+//! the report.
+
+use std::collections::BTreeMap;
+
+use model::metrics::{ClipScores, score_clip};
+use serde::{Deserialize, Serialize};
+use shared_types::topic::TopicKind;
+use shared_types::{DType, Stage, TensorHeader};
+
+use super::{Context, Flow, Handler, Inputs, Outputs, ServiceError, serve};
+use crate::transport::{AnyPublisher, AnySubscriber, now_ns};
+
+/// Per-stage and end-to-end latency of one clip, in milliseconds.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct Latency {
+    pub stages_ms: BTreeMap<String, f64>,
+    pub end_to_end_ms: f64,
+    /// End to end minus the stages' own work: transport, queueing, waiting.
+    pub overhead_ms: f64,
+}
+
+/// One clip's scores as the scorer publishes them.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ClipReport {
+    #[serde(flatten)]
+    pub scores: ClipScores,
+    pub latency: Latency,
+}
+
+/// What the scorer writes at the end, `scores.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ScoresFile {
+    pub clips: Vec<ClipReport>,
+    pub summary: model::metrics::Summary,
+}
+
+/// Latencies from a predicted clip's header and the scorer's own stamps.
+pub fn latency(h: &TensorHeader, scored_ns: u64) -> Latency {
+    let mut l = Latency::default();
+    let mut work = 0.0;
+    for s in Stage::ALL {
+        let (a, b) = (h.started_ns[s as usize], h.finished_ns[s as usize]);
+        if a > 0 && b >= a {
+            let ms = (b - a) as f64 / 1e6;
+            l.stages_ms.insert(s.name().to_string(), ms);
+            work += ms;
+        }
+    }
+    let start = h.started_ns[Stage::Ingest as usize];
+    if start > 0 {
+        l.end_to_end_ms = scored_ns.saturating_sub(start) as f64 / 1e6;
+        l.overhead_ms = (l.end_to_end_ms - work).max(0.0);
+    }
+    l
+}
+
+pub fn run(ctx: &Context) -> Result<(), ServiceError> {
+    let (inputs, mut outputs) = ctx.ports()?;
+    let index = |k: TopicKind| inputs.subs.iter().position(|s| TopicKind::of(s.topic()) == k);
+    let mut scorer = Scorer {
+        ctx,
+        predicted_input: index(TopicKind::VideoPredicted)
+            .ok_or_else(|| ServiceError::Failed("the scorer needs `video/predicted`".into()))?,
+        truth_input: index(TopicKind::VideoTruth)
+            .ok_or_else(|| ServiceError::Failed("the scorer needs `video/truth`".into()))?,
+        predicted: BTreeMap::new(),
+        truth: BTreeMap::new(),
+        context: BTreeMap::new(),
+        reports: Vec::new(),
+        ended: false,
+    };
+    ctx.mark_ready()?;
+    outputs.handshake()?;
+    serve(&inputs, &mut outputs, &mut scorer)?;
+    scorer.finish(&mut outputs)
+}
+
+struct Scorer<'c> {
+    ctx: &'c Context,
+    predicted_input: usize,
+    truth_input: usize,
+    predicted: BTreeMap<u64, (Vec<u8>, TensorHeader)>,
+    truth: BTreeMap<u64, Vec<u8>>,
+    context: BTreeMap<u64, Vec<u8>>,
+    reports: Vec<ClipReport>,
+    ended: bool,
+}
+
+impl Scorer<'_> {
+    fn publish_json(
+        &self,
+        outputs: &mut Outputs,
+        value: &impl Serialize,
+        flags: u32,
+    ) -> Result<(), ServiceError> {
+        let bytes = serde_json::to_vec(value).expect("serializable");
+        let mut h = TensorHeader::new(0, DType::U8, &[bytes.len()]);
+        h.flags = flags;
+        if let Some(AnyPublisher::U8(p)) = outputs.pubs.first_mut() {
+            p.publish(h, &bytes)?;
+        }
+        Ok(())
+    }
+
+    fn drain(&mut self, outputs: &mut Outputs) -> Result<(), ServiceError> {
+        let ready: Vec<u64> = self.predicted.keys().filter(|c| self.truth.contains_key(c)).copied().collect();
+        for clip in ready {
+            let (pred, h) = self.predicted.remove(&clip).expect("listed");
+            let truth = self.truth.remove(&clip).expect("listed");
+            let started = now_ns();
+            let dims = h.shape();
+            let (f, hh, ww) = (dims[0], dims[2], dims[3]);
+            if truth.len() != pred.len() {
+                return Err(ServiceError::Failed(format!(
+                    "clip {clip}: {} predicted values but {} true ones; the sampler and ingest disagree on the clip size",
+                    pred.len(),
+                    truth.len()
+                )));
+            }
+            let mut scores = score_clip(clip, &pred, &truth, f, hh, ww);
+            scores.modalities = h.mask().to_string();
+            let mut hdr = h;
+            hdr.stamp_started(Stage::Scorer, started);
+            let done = now_ns();
+            hdr.stamp_finished(Stage::Scorer, done);
+            let report = ClipReport { scores, latency: latency(&hdr, done) };
+            self.publish_json(outputs, &report, 0)?;
+            outputs.note_sent(0);
+            outputs.note_stage(now_ns() - started);
+            if let Some(dir) = &self.ctx.pipeline.run.report {
+                let context = self.context.remove(&clip);
+                crate::report::write_strip(dir, &report.scores, context.as_deref(), &pred, &truth, f, hh, ww)
+                    .map_err(|e| {
+                        ServiceError::Failed(format!("cannot write the strip of clip {clip}: {e}"))
+                    })?;
+            } else {
+                self.context.remove(&clip);
+            }
+            self.reports.push(report);
+        }
+        Ok(())
+    }
+
+    fn finish(self, outputs: &mut Outputs) -> Result<(), ServiceError> {
+        let clips: Vec<ClipScores> = self.reports.iter().map(|r| r.scores.clone()).collect();
+        let summary = model::metrics::summarize(&clips);
+        let file = ScoresFile { clips: self.reports.clone(), summary: summary.clone() };
+        self.ctx.run.write_json("scores.json", &file)?;
+        if let Some(dir) = &self.ctx.pipeline.run.report {
+            crate::report::write_report(dir, &file, &self.ctx.pipeline)
+                .map_err(|e| ServiceError::Failed(format!("cannot write the report: {e}")))?;
+        }
+        self.publish_json(outputs, &summary, shared_types::header::FLAG_END_OF_STREAM)?;
+        tracing::info!(clips = clips.len(), mse = summary.mse.mean, psnr = summary.psnr.mean, "scored");
+        Ok(())
+    }
+}
+
+impl Handler for Scorer<'_> {
+    fn on_input(&mut self, inputs: &Inputs, outputs: &mut Outputs, i: usize) -> Result<Flow, ServiceError> {
+        let AnySubscriber::U8(sub) = &inputs.subs[i] else {
+            return Err(ServiceError::Failed("the scorer reads u8 video topics".into()));
+        };
+        while let Some(r) = sub.receive()? {
+            inputs.note(&r, sub.topic());
+            let h = *r.header();
+            if h.is_end_of_stream() {
+                if i == self.predicted_input {
+                    self.ended = true;
+                }
+                continue;
+            }
+            if i == self.predicted_input {
+                self.predicted.insert(h.clip_id, (r.payload().to_vec(), h));
+            } else if i == self.truth_input {
+                self.truth.insert(h.clip_id, r.payload().to_vec());
+            } else {
+                self.context.insert(h.clip_id, r.payload().to_vec());
+            }
+        }
+        self.drain(outputs)?;
+        Ok(if self.ended { Flow::Stop } else { Flow::Continue })
+    }
+}
