@@ -20,6 +20,10 @@ pub struct Cli {
 pub enum Command {
     /// Start every service of a pipeline and watch over them until the run ends or Ctrl-C
     Up(UpArgs),
+    /// Publish a recording's sensor and video streams through a pipeline again
+    Replay(ReplayArgs),
+    /// Run a pipeline over a split in batch and write its metric table
+    Eval(EvalArgs),
     /// List the services of the latest (or given) run: state, PID, restarts
     Ps(RunSelect),
     /// Show per-topic rate and hop latency of a running pipeline, live
@@ -292,4 +296,42 @@ pub struct ModelInfoArgs {
     /// Print JSON with `params` and `flops_per_step`
     #[arg(long)]
     pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct ReplayArgs {
+    /// The MCAP file `mmsim up --record` wrote
+    pub file: PathBuf,
+    /// The pipeline whose ingest is replaced by the recording
+    #[arg(long, default_value = "pipeline.toml")]
+    pub pipeline: PathBuf,
+    /// `fast`, or `recorded` for the recorded pace
+    #[arg(long, default_value = "fast")]
+    pub rate: String,
+    /// Record the replay to this MCAP file
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+    /// Write a report into this directory
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// The pipeline to run
+    #[arg(default_value = "pipeline.toml")]
+    pub pipeline: PathBuf,
+    /// `train`, `val`, `test` or `all`
+    #[arg(long, default_value = "test")]
+    pub split: String,
+    /// At most this many clips
+    #[arg(long)]
+    pub clips: Option<u64>,
+    /// Where to write the report (default `reports/eval-<split>`)
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    #[arg(long)]
+    pub quiet: bool,
 }

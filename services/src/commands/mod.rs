@@ -14,6 +14,8 @@ use crate::cli::{BenchCommand, Cli, Command};
 pub fn run(cli: Cli) -> Result<ExitCode> {
     match cli.command {
         Command::Up(args) => runtime::up(args),
+        Command::Replay(args) => runtime::replay(args),
+        Command::Eval(args) => runtime::eval(args),
         Command::Ps(args) => runtime::ps(args),
         Command::Top(args) => runtime::top(args),
         Command::Stop(args) => runtime::stop(args),

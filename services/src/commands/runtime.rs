@@ -9,7 +9,7 @@ use iceoryx2::prelude::*;
 use shared_types::pipeline::{Pipeline, ServiceKind};
 use shared_types::topic;
 
-use crate::cli::{RunSelect, ServiceArgs, ServiceKindArg, StopArgs, SwapArgs, TopArgs, UpArgs};
+use crate::cli::{EvalArgs, ReplayArgs, RunSelect, ServiceArgs, ServiceKindArg, StopArgs, SwapArgs, TopArgs, UpArgs};
 use crate::plan::TopicPlan;
 use crate::run_dir::{self, RunDir, STATE_FILE};
 use crate::service::{self, Context, Ipc, ServiceStats};
@@ -52,12 +52,18 @@ pub fn prepare_pipeline(args: &UpArgs) -> Result<Pipeline> {
 
 pub fn up(args: UpArgs) -> Result<ExitCode> {
     let pipeline = prepare_pipeline(&args)?;
+    run_pipeline(pipeline, args.quiet).map(|(code, _)| code)
+}
+
+/// Runs a prepared pipeline to its end; returns the exit code and the run directory.
+pub fn run_pipeline(pipeline: Pipeline, quiet: bool) -> Result<(ExitCode, RunDir)> {
     let geometry = crate::geometry::of_pipeline(&pipeline)?;
     let plan = TopicPlan::derive(&pipeline, geometry.as_ref())?;
     let run = RunDir::create(&run_dir::base_dir())?;
     tracing::info!(run = %run.path.display(), "starting {} services", pipeline.enabled().count());
     let exe = std::env::current_exe().context("cannot find the running `mmsim` executable")?;
-    let live = !args.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let live = !quiet && std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let dir = run.clone();
     let sup = Supervisor::new(run, pipeline, &plan, UpOptions { exe, env: Vec::new(), live })?;
     let sup_state = run_supervisor(sup)?;
     let failed: Vec<_> = sup_state
@@ -68,11 +74,41 @@ pub fn up(args: UpArgs) -> Result<ExitCode> {
         .collect();
     eprintln!("{}", supervisor::render_table(&sup_state));
     if failed.is_empty() {
-        Ok(ExitCode::SUCCESS)
+        Ok((ExitCode::SUCCESS, dir))
     } else {
         eprintln!("error: failed services: {}", failed.join(", "));
-        Ok(ExitCode::FAILURE)
+        Ok((ExitCode::FAILURE, dir))
     }
+}
+
+pub fn replay(args: ReplayArgs) -> Result<ExitCode> {
+    let up = UpArgs { pipeline: args.pipeline.clone(), clips: None, record: args.record.clone(), report: args.report.clone(), quiet: args.quiet };
+    let mut pipeline = prepare_pipeline(&up)?;
+    let ingest = pipeline
+        .services
+        .iter_mut()
+        .find(|s| s.kind == ServiceKind::Ingest)
+        .with_context(|| format!("`{}` has no ingest service to replace", args.pipeline.display()))?;
+    ingest.replay = Some(std::fs::canonicalize(&args.file).with_context(|| format!("cannot find `{}`", args.file.display()))?);
+    ingest.rate = match args.rate.as_str() {
+        "fast" => shared_types::pipeline::Rate::Fast,
+        "recorded" => shared_types::pipeline::Rate::Multiple(1.0),
+        other => bail!("unknown rate `{other}`; expected fast or recorded"),
+    };
+    run_pipeline(pipeline, args.quiet).map(|(code, _)| code)
+}
+
+pub fn eval(args: EvalArgs) -> Result<ExitCode> {
+    let report = args.report.clone().unwrap_or_else(|| PathBuf::from(format!("reports/eval-{}", args.split)));
+    let up = UpArgs { pipeline: args.pipeline.clone(), clips: args.clips, record: None, report: Some(report.clone()), quiet: args.quiet };
+    let mut pipeline = prepare_pipeline(&up)?;
+    pipeline.run.split = args.split.clone();
+    let (code, run) = run_pipeline(pipeline, args.quiet)?;
+    let scores: crate::service::scorer::ScoresFile = run.read_json("scores.json")?;
+    let s = &scores.summary;
+    println!("{} clips of `{}`: MSE {}  PSNR {}  SSIM {}", s.clips, args.split, s.mse, s.psnr, s.ssim);
+    println!("report: {}", report.join("report.md").display());
+    Ok(code)
 }
 
 fn run_supervisor(mut sup: Supervisor) -> Result<RunState> {

@@ -115,7 +115,62 @@ pub fn end_streams(outputs: &mut super::Outputs) -> Result<(), ServiceError> {
     Ok(())
 }
 
+/// Publishes the sensor and video messages of a recording again, with their recorded headers,
+/// in the order they were recorded; at their recorded pace with `rate = "realtime"` (or a
+/// multiple), else as fast as the subscribers take them.
+fn replay(ctx: &Context, path: &std::path::Path) -> Result<(), ServiceError> {
+    let records = crate::record::read_tensors(path).map_err(|e| ServiceError::Failed(e.to_string()))?;
+    let (inputs, mut outputs) = ctx.ports()?;
+    ctx.mark_ready()?;
+    outputs.handshake()?;
+    let mut report = IngestReport::default();
+    let start = Instant::now();
+    let t0 = records.first().map_or(0, |r| r.log_time);
+    for r in &records {
+        let Some(o) = outputs.index_of(&r.topic) else { continue };
+        if r.header.is_end_of_stream() {
+            continue;
+        }
+        if inputs.stop_requested() || ctx.node.wait(Duration::ZERO).is_err() {
+            break;
+        }
+        if let Rate::Multiple(x) = ctx.config.rate {
+            let due = start + Duration::from_secs_f64((r.log_time.saturating_sub(t0)) as f64 / 1e9 / x);
+            if ctx.node.wait(due.saturating_duration_since(Instant::now())).is_err() {
+                break;
+            }
+        }
+        let mut h = r.header;
+        h.started_ns = [0; shared_types::header::N_STAGES];
+        h.finished_ns = [0; shared_types::header::N_STAGES];
+        h.stamp_started(Stage::Ingest, now_ns());
+        h.stamp_finished(Stage::Ingest, now_ns());
+        match &mut outputs.pubs[o] {
+            AnyPublisher::F32(p) => {
+                let v: Vec<f32> = r.data.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes"))).collect();
+                p.publish(h, &v)?;
+            }
+            AnyPublisher::U8(p) => p.publish(h, &r.data)?,
+            AnyPublisher::I32(p) => {
+                let v: Vec<i32> = r.data.chunks_exact(4).map(|b| i32::from_le_bytes(b.try_into().expect("4 bytes"))).collect();
+                p.publish(h, &v)?;
+            }
+        }
+        outputs.note_sent(o);
+        if TopicKind::of(&r.topic) == TopicKind::VideoContext {
+            report.clips.push(r.header.clip_id);
+        }
+    }
+    end_streams(&mut outputs)?;
+    ctx.run.write_json("ingest.json", &report)?;
+    tracing::info!(clips = report.clips.len(), file = %path.display(), "replay done");
+    Ok(())
+}
+
 pub fn run(ctx: &Context) -> Result<(), ServiceError> {
+    if let Some(path) = &ctx.config.replay {
+        return replay(ctx, path);
+    }
     let run = &ctx.pipeline.run;
     let path = run.data.clone().ok_or_else(|| ServiceError::Failed("ingest needs `[run].data`".into()))?;
     let ds = ClipDataset::open(&path).map_err(|e| ServiceError::Failed(e.to_string()))?;

@@ -351,7 +351,9 @@ pub fn serve(inputs: &Inputs, outputs: &mut Outputs, handler: &mut impl Handler)
         guards.push(waitset.attach_notification(s.listener()).map_err(|e| iox(&e))?);
     }
     let stop_guard = waitset.attach_notification(&inputs.control).map_err(|e| iox(&e))?;
-    let tick = waitset.attach_interval(STATS_INTERVAL).map_err(|e| iox(&e))?;
+    // The statistics tick is kept here, not as a WaitSet interval: a WaitSet reports intervals
+    // only when it times out, which a busy input prevents.
+    let mut next_tick = Instant::now() + STATS_INTERVAL;
     // Samples may have arrived before the WaitSet existed.
     for i in 0..inputs.subs.len() {
         if handler.on_input(inputs, outputs, i)? == Flow::Stop {
@@ -360,16 +362,15 @@ pub fn serve(inputs: &Inputs, outputs: &mut Outputs, handler: &mut impl Handler)
         }
     }
     loop {
-        let timeout = handler.next_timeout().unwrap_or(Duration::MAX);
+        let to_tick = next_tick.saturating_duration_since(Instant::now());
+        let timeout = handler.next_timeout().unwrap_or(Duration::MAX).min(to_tick);
         let mut fired = vec![false; guards.len()];
-        let (mut stop, mut ticked) = (false, false);
+        let mut stop = false;
         let result = waitset
             .wait_and_process_once_with_timeout(
                 |id| {
                     if id.has_event_from(&stop_guard) {
                         let _ = inputs.control.try_wait(|ev| stop |= ev.id.as_value() == EVENT_STOP);
-                    } else if id.has_event_from(&tick) {
-                        ticked = true;
                     } else if let Some(i) = guards.iter().position(|g| id.has_event_from(g)) {
                         fired[i] = true;
                     }
@@ -405,7 +406,9 @@ pub fn serve(inputs: &Inputs, outputs: &mut Outputs, handler: &mut impl Handler)
                 }
             }
         }
+        let ticked = Instant::now() >= next_tick;
         if ticked {
+            next_tick = Instant::now() + STATS_INTERVAL;
             outputs.publish_stats(inputs)?;
             handler.on_tick(inputs, outputs)?;
         }

@@ -1,0 +1,229 @@
+//! The streaming simulator as separate processes on a tiny trained model: a full run, an
+//! encoder killed mid-stream, a live swap, MCAP recording read by Python's `mcap`, and replay.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+use std::time::Duration;
+
+use nix::sys::signal::Signal;
+use serde_json::Value;
+
+use crate::util::{Scratch, pid_of, service, signal, wait_child};
+
+/// A tiny world, its clip dataset and a briefly trained tiny checkpoint, made once.
+struct Fixture {
+    _scratch: Scratch,
+    data: PathBuf,
+    checkpoint: PathBuf,
+}
+
+fn fixture() -> &'static Fixture {
+    static F: OnceLock<Fixture> = OnceLock::new();
+    F.get_or_init(|| {
+        let s = Scratch::new();
+        let run = |args: &[&str]| {
+            let out = s.cmd(args).output().unwrap();
+            assert!(out.status.success(), "mmsim {args:?} failed:\n{}", String::from_utf8_lossy(&out.stderr));
+        };
+        let world = s.path("world");
+        run(&["synth", "--out", world.to_str().unwrap(), "--subjects", "6", "--minutes", "0.4", "--seed", "1"]);
+        let data = s.path("clips.h5");
+        run(&["prepare", "--dir", world.to_str().unwrap(), "--out", data.to_str().unwrap(), "--size", "16", "--history", "2", "--horizon", "4"]);
+        let frames = s.path("frames");
+        run(&["train-frames", "--data", data.to_str().unwrap(), "--out", frames.to_str().unwrap(), "--preset", "tiny", "--steps", "30", "--batch-size", "8"]);
+        let cfg = s.write(
+            "train.toml",
+            &format!("preset = \"tiny\"\nsteps = 12\nbatch_size = 4\nval_clips = 4\nframe_encoder = \"{}\"\n", frames.display()),
+        );
+        let ckpt = s.path("ckpt");
+        run(&["train", "--config", cfg.to_str().unwrap(), "--data", data.to_str().unwrap(), "--out", ckpt.to_str().unwrap()]);
+        Fixture { _scratch: s, data, checkpoint: ckpt }
+    })
+}
+
+/// The default pipeline on the fixture, with `rate` for ingest and `extra` appended.
+fn pipeline(f: &Fixture, rate: &str, restart: &str, extra: &str) -> String {
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../pipeline.toml")).unwrap();
+    text.replace("data/synth/clips.h5", f.data.to_str().unwrap())
+        .replace("runs/small", f.checkpoint.to_str().unwrap())
+        .replace("rate = \"fast\"", &format!("rate = {rate}"))
+        .replace("steps = 20", "steps = 3")
+        .replace("deadline_ms = 2000", "deadline_ms = 600")
+        .replace("kind = \"encoder\"\n", &format!("kind = \"encoder\"\nrestart = \"{restart}\"\n"))
+        + extra
+}
+
+fn scores(s: &Scratch) -> Value {
+    s.run_json("scores.json")
+}
+
+fn ingested(s: &Scratch) -> Vec<u64> {
+    s.run_json("ingest.json")["clips"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect()
+}
+
+fn scored_ids(scores: &Value) -> Vec<u64> {
+    let mut v: Vec<u64> = scores["clips"].as_array().unwrap().iter().map(|c| c["clip_id"].as_u64().unwrap()).collect();
+    v.sort_unstable();
+    v
+}
+
+#[test]
+fn a_full_run_scores_every_clip_and_writes_the_report() {
+    let f = fixture();
+    let s = Scratch::new();
+    let p = s.write("pipeline.toml", &pipeline(f, "\"fast\"", "on-failure", ""));
+    let report = s.path("report");
+    let mut up = s.up(&p, &["--clips", "6", "--report", report.to_str().unwrap()]);
+    let status = wait_child(&mut up, Duration::from_secs(180), || s.up_log());
+    assert!(status.success(), "{}", s.up_log());
+    let sc = scores(&s);
+    let mut ids = ingested(&s);
+    ids.sort_unstable();
+    assert_eq!(ids.len(), 6);
+    assert_eq!(scored_ids(&sc), ids, "every ingested clip has its metrics");
+    for c in sc["clips"].as_array().unwrap() {
+        assert_eq!(c["frame_mse"].as_array().unwrap().len(), 4, "one MSE per predicted frame");
+        assert_eq!(c["modalities"], "hand_pose+hand_force+body_pose+emg");
+        let psnr = c["psnr"].as_f64().unwrap();
+        assert!(psnr > 3.0 && psnr < 100.0, "a real prediction, not a copy: {psnr}");
+    }
+    assert!(sc["summary"]["mse"]["ci95"].as_f64().unwrap() > 0.0);
+    let md = std::fs::read_to_string(report.join("report.md")).unwrap();
+    assert!(md.contains("| MSE ↓ |") && md.contains("Temporal drift"), "{md}");
+    assert!(report.join("drift.png").is_file());
+    assert_eq!(std::fs::read_dir(report.join("strips")).unwrap().count(), 6);
+}
+
+#[test]
+fn a_killed_encoder_never_stalls_the_pipeline_and_the_masks_record_it() {
+    let f = fixture();
+    let s = Scratch::new();
+    // Clips about 0.1 s apart; the EMG encoder is not restarted.
+    let p = s.write("pipeline.toml", &pipeline(f, "4.0", "never", ""));
+    let mut up = s.up(&p, &["--clips", "24"]);
+    let state = s.wait_state(Duration::from_secs(120), |st| {
+        st["stats"].get("scorer").is_some_and(|sc| sc["inputs"].as_array().is_some_and(|i| i.iter().any(|t| t["topic"] == "video/predicted" && t["count"].as_u64() >= Some(4))))
+    });
+    signal(pid_of(&state, "encoder-emg").unwrap(), Signal::SIGKILL);
+    let status = wait_child(&mut up, Duration::from_secs(180), || s.up_log());
+    assert!(!status.success(), "a failed service makes `up` report failure");
+    let state = s.state().unwrap();
+    assert_eq!(service(&state, "encoder-emg")["state"], "failed");
+    assert_eq!(service(&state, "encoder-emg")["last_exit"], "signal SIGKILL");
+    let sc = scores(&s);
+    let mut ids = ingested(&s);
+    ids.sort_unstable();
+    assert_eq!(scored_ids(&sc), ids, "no clip is dropped by the pipeline");
+    let clips = sc["clips"].as_array().unwrap();
+    let without: Vec<&Value> = clips.iter().filter(|c| !c["modalities"].as_str().unwrap().contains("emg")).collect();
+    assert!(!without.is_empty(), "clips after the kill are fused without EMG");
+    assert!(clips.iter().any(|c| c["modalities"] == "hand_pose+hand_force+body_pose+emg"), "clips before it had every modality");
+    for c in &without {
+        assert_eq!(c["modalities"], "hand_pose+hand_force+body_pose", "only EMG is missing");
+    }
+}
+
+#[test]
+fn a_live_swap_loses_no_clip() {
+    let f = fixture();
+    let s = Scratch::new();
+    let p = s.write("pipeline.toml", &pipeline(f, "4.0", "on-failure", ""));
+    let mut up = s.up(&p, &["--clips", "24"]);
+    s.wait_state(Duration::from_secs(120), |st| {
+        st["stats"].get("scorer").is_some_and(|sc| sc["inputs"].as_array().is_some_and(|i| i.iter().any(|t| t["topic"] == "video/predicted" && t["count"].as_u64() >= Some(3))))
+    });
+    let with = format!("checkpoint = \"{}\"", f.checkpoint.display());
+    let out = s.cmd(&["swap", "encoder-hand_pose", "--with", &with]).output().unwrap();
+    let said = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "swap failed: {}{}", said, String::from_utf8_lossy(&out.stderr));
+    assert!(said.contains("now runs as `encoder-hand_pose@1`"), "{said}");
+    let status = wait_child(&mut up, Duration::from_secs(180), || s.up_log());
+    assert!(status.success(), "{}", s.up_log());
+    let state = s.state().unwrap();
+    let svc = service(&state, "encoder-hand_pose");
+    assert_eq!(svc["instance"], "encoder-hand_pose@1");
+    assert_eq!(svc["history"].as_array().unwrap().len(), 2);
+    let sc = scores(&s);
+    let mut ids = ingested(&s);
+    ids.sort_unstable();
+    assert_eq!(scored_ids(&sc), ids, "every clip is scored");
+    for c in sc["clips"].as_array().unwrap() {
+        assert!(c["modalities"].as_str().unwrap().contains("hand_pose"), "make-before-break: clip {} lost hand pose", c["clip_id"]);
+    }
+}
+
+fn py_json(args: &[&str]) -> Value {
+    let out = Command::new("python3")
+        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/py/mcap_summary.py"))
+        .args(args)
+        .output()
+        .expect("python3 runs");
+    assert!(out.status.success(), "python mcap: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+fn predicted(file: &Path) -> Vec<(u64, Vec<u8>)> {
+    let mut v: Vec<(u64, Vec<u8>)> = services::record::read_tensors(file)
+        .unwrap()
+        .into_iter()
+        .filter(|r| r.topic == "video/predicted" && !r.header.is_end_of_stream())
+        .map(|r| (r.header.clip_id, r.data))
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn the_recording_reads_in_python_and_replays_bit_for_bit() {
+    let f = fixture();
+    let s = Scratch::new();
+    let p = s.write("pipeline.toml", &pipeline(f, "\"fast\"", "on-failure", ""));
+    let first = s.path("first.mcap");
+    let mut up = s.up(&p, &["--clips", "5", "--record", first.to_str().unwrap()]);
+    assert!(wait_child(&mut up, Duration::from_secs(180), || s.up_log()).success(), "{}", s.up_log());
+
+    let summary = py_json(&[first.to_str().unwrap()]);
+    let ch = &summary["channels"];
+    // Six tensor messages (five clips and the end of stream) on every data topic.
+    for t in ["/sensor/hand_pose", "/sensor/emg", "/feature/emg", "/video/context", "/condition", "/video/predicted"] {
+        assert_eq!(ch[t]["count"], 6, "{t}: {ch}");
+        assert_eq!(ch[t]["schema"], "mmsim.Tensor");
+        assert_eq!(ch[t]["message_encoding"], "protobuf");
+    }
+    assert_eq!(ch["/video/predicted/image"]["schema"], "foxglove.RawImage");
+    assert_eq!(ch["/video/predicted/image"]["count"], 5 * 4, "one image per predicted frame");
+    assert_eq!(ch["/video/context/image"]["count"], 5 * 2);
+    assert_eq!(ch["/metrics"]["message_encoding"], "json");
+    assert_eq!(summary["compression"], serde_json::json!(["zstd"]));
+
+    let second = s.path("second.mcap");
+    let out = s.cmd(&["replay", first.to_str().unwrap(), "--pipeline", p.to_str().unwrap(), "--record", second.to_str().unwrap(), "--quiet"]).output().unwrap();
+    assert!(out.status.success(), "replay: {}", String::from_utf8_lossy(&out.stderr));
+    let (a, b) = (predicted(&first), predicted(&second));
+    assert_eq!(a.len(), 5);
+    assert_eq!(a, b, "the replay reproduces every predicted frame bit for bit");
+}
+
+#[test]
+fn after_a_sigkill_the_recording_is_recoverable_to_its_last_closed_chunk() {
+    let f = fixture();
+    let s = Scratch::new();
+    let p = s.write("pipeline.toml", &pipeline(f, "4.0", "on-failure", "").replace("enabled = false", "enabled = true\nrestart = \"never\""));
+    let file = s.path("killed.mcap");
+    let mut up = s.up(&p, &["--clips", "40", "--record", file.to_str().unwrap()]);
+    s.wait_state(Duration::from_secs(120), |st| {
+        st["stats"].get("recorder").is_some_and(|r| r["inputs"].as_array().is_some_and(|i| i.iter().any(|t| t["topic"] == "video/predicted" && t["count"].as_u64() >= Some(6))))
+    });
+    // At least one chunk closes a second after the first writes.
+    std::thread::sleep(Duration::from_millis(1500));
+    let state = s.state().unwrap();
+    signal(pid_of(&state, "recorder").unwrap(), Signal::SIGKILL);
+    wait_child(&mut up, Duration::from_secs(180), || s.up_log());
+    let streamed = py_json(&["--stream", file.to_str().unwrap()]);
+    let n = streamed["channels"]["/video/predicted"]["count"].as_u64().unwrap_or(0);
+    assert!(n >= 3, "Python's streaming reader recovers the closed chunks: {streamed}");
+    let ours = services::record::read_tensors(&file).unwrap();
+    let pred = ours.iter().filter(|r| r.topic == "video/predicted").count() as u64;
+    assert_eq!(pred, n, "both readers recover the same messages");
+}
