@@ -46,6 +46,8 @@ pub enum Command {
     Train(TrainArgs),
     /// Print a preset's parameter count and FLOPs per denoising step
     ModelInfo(ModelInfoArgs),
+    /// Make the synthetic world, prepare it, and train a preset: everything `mmsim up` needs
+    Quickstart(QuickstartArgs),
     /// Run one service process (the supervisor starts these)
     Service(ServiceArgs),
     /// Measure the transport or the model
@@ -334,4 +336,29 @@ pub struct EvalArgs {
     pub report: Option<PathBuf>,
     #[arg(long)]
     pub quiet: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct QuickstartArgs {
+    /// The model preset to train
+    #[arg(long, default_value = "small")]
+    pub preset: String,
+    /// The training configuration (default `configs/<preset>.toml`)
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Where the synthetic world and its clips go
+    #[arg(long, default_value = "data/synth")]
+    pub data: PathBuf,
+    /// Where the frame encoder and the checkpoint go (`runs/frames`, `runs/<preset>`)
+    #[arg(long, default_value = "runs")]
+    pub runs: PathBuf,
+    #[arg(long, default_value_t = 6)]
+    pub subjects: u32,
+    #[arg(long, default_value_t = 2.0)]
+    pub minutes: f64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// `cpu`, `cuda` or `cuda:N`
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
 }

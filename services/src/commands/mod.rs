@@ -27,6 +27,7 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
         Command::TrainFrames(args) => model::train_frames(args),
         Command::Train(args) => model::train(args),
         Command::ModelInfo(args) => model::info(args),
+        Command::Quickstart(args) => model::quickstart(args),
         Command::Service(args) => runtime::service(args),
         Command::Bench(BenchCommand::Transport(args)) => crate::bench::transport::run(args),
         Command::Bench(BenchCommand::TransportPeer(args)) => crate::bench::transport::peer(args),

@@ -6,7 +6,7 @@ use anyhow::{Result, anyhow};
 use model::config::SimulatorConfig;
 
 use crate::backend::{DeviceSpec, dispatch_autodiff};
-use crate::cli::{ModelInfoArgs, TrainArgs, TrainFramesArgs};
+use crate::cli::{ModelInfoArgs, QuickstartArgs, TrainArgs, TrainFramesArgs};
 use crate::train::{FramesJob, TrainJob, read_config};
 
 fn device(s: &str) -> Result<DeviceSpec> {
@@ -84,5 +84,50 @@ pub fn info(args: ModelInfoArgs) -> Result<ExitCode> {
         println!("  total parameters         {total:>13}");
         println!("  FLOPs per denoising step (batch 1): {:.2} GFLOP", flops as f64 / 1e9);
     }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Runs `mmsim <args>` as a child, so each step shows its own progress bars.
+fn step(what: &str, args: &[String]) -> Result<()> {
+    eprintln!("==> {what}");
+    let status = std::process::Command::new(std::env::current_exe()?).args(args).status()?;
+    if !status.success() {
+        anyhow::bail!("{what} failed ({status})");
+    }
+    Ok(())
+}
+
+pub fn quickstart(args: QuickstartArgs) -> Result<ExitCode> {
+    let cfg = SimulatorConfig::preset(&args.preset)?;
+    let s = |p: &std::path::Path| p.to_string_lossy().into_owned();
+    let world = args.data.clone();
+    let clips = args.data.join("clips.h5");
+    let frames = args.runs.join("frames");
+    let ckpt = args.runs.join(&args.preset);
+    if !world.join("S00.hdf5").exists() {
+        step("synthetic world", &["synth".into(), "--out".into(), s(&world), "--subjects".into(), args.subjects.to_string(), "--minutes".into(), args.minutes.to_string(), "--seed".into(), args.seed.to_string()])?;
+    }
+    if !clips.exists() {
+        step(
+            "clip dataset",
+            &["prepare".into(), "--dir".into(), s(&world), "--out".into(), s(&clips), "--size".into(), cfg.image_size.to_string(), "--history".into(), cfg.history.to_string(), "--horizon".into(), cfg.horizon.to_string()],
+        )?;
+    }
+    if !frames.join(model::checkpoint::Part::FrameEncoder.file_name()).exists() {
+        step("frame encoder", &["train-frames".into(), "--data".into(), s(&clips), "--out".into(), s(&frames), "--preset".into(), args.preset.clone(), "--device".into(), args.device.clone()])?;
+    }
+    let config = args.config.clone().unwrap_or_else(|| std::path::PathBuf::from(format!("configs/{}.toml", args.preset)));
+    // The configuration's frame encoder is the one just trained.
+    let text = std::fs::read_to_string(&config).map_err(|e| anyhow!("cannot read `{}`: {e}", config.display()))?;
+    let mut table: toml::Table = toml::from_str(&text)?;
+    table.insert("frame_encoder".into(), toml::Value::String(s(&std::fs::canonicalize(&frames)?)));
+    std::fs::create_dir_all(&ckpt)?;
+    let resolved = ckpt.join("train.toml");
+    std::fs::write(&resolved, toml::to_string(&table)?)?;
+    step(
+        &format!("training the `{}` preset", args.preset),
+        &["train".into(), "--config".into(), s(&resolved), "--data".into(), s(&clips), "--out".into(), s(&ckpt), "--resume".into(), "--device".into(), args.device.clone()],
+    )?;
+    eprintln!("==> ready: `mmsim up` runs the simulator on `{}` with `{}`", clips.display(), ckpt.display());
     Ok(ExitCode::SUCCESS)
 }
