@@ -159,6 +159,8 @@ pub enum ServiceKindArg {
 pub enum BenchCommand {
     /// One-way hop latency and throughput between two processes: iceoryx2 against a Unix socket
     Transport(BenchTransportArgs),
+    /// Time per denoising step, per sampled clip and per training step on a device
+    Model(BenchModelArgs),
     /// The receiving side of `bench transport` (started by it)
     #[command(hide = true)]
     TransportPeer(TransportPeerArgs),
@@ -361,4 +363,34 @@ pub struct QuickstartArgs {
     /// `cpu`, `cuda` or `cuda:N`
     #[arg(long, default_value = "cpu")]
     pub device: String,
+}
+
+#[derive(Debug, Args)]
+pub struct BenchModelArgs {
+    /// `tiny`, `small` or `paper`
+    #[arg(long, default_value = "small")]
+    pub preset: String,
+    /// `cpu`, `cuda` or `cuda:N`
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Batch sizes of the denoising step (default: 1 and 16 on a GPU, 1 and 4 on the CPU)
+    #[arg(long, value_delimiter = ',')]
+    pub batch: Vec<usize>,
+    /// Batch of the training step, 0 to skip (default: 18 on a GPU, 4 on the CPU)
+    #[arg(long)]
+    pub train_batch: Option<usize>,
+    /// Sampler steps of the clip latencies
+    #[arg(long, value_delimiter = ',', default_value = "10,20,50")]
+    pub clip_steps: Vec<usize>,
+    /// `native` or `gemm` convolutions (default: the device's fast choice)
+    #[arg(long)]
+    pub conv: Option<String>,
+    /// `f32` or `bf16` matrix work (default: the device's fast choice)
+    #[arg(long)]
+    pub compute: Option<String>,
+    #[arg(long, default_value_t = 10)]
+    pub repeats: usize,
+    /// Print JSON
+    #[arg(long)]
+    pub json: bool,
 }

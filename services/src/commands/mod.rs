@@ -31,5 +31,6 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
         Command::Service(args) => runtime::service(args),
         Command::Bench(BenchCommand::Transport(args)) => crate::bench::transport::run(args),
         Command::Bench(BenchCommand::TransportPeer(args)) => crate::bench::transport::peer(args),
+        Command::Bench(BenchCommand::Model(args)) => crate::bench::run_model(args),
     }
 }

@@ -1,0 +1,143 @@
+//! `mmsim bench model`: the model's speed on a device, warm, median of repeats, with the
+//! achieved TFLOP/s from the counted FLOPs.
+//!
+//! - `denoise`: one UNet evaluation (a denoising step) at each batch size;
+//! - `clip`: one clip sampled (history → horizon frames) at 10, 20 and 50 DPM-Solver++ steps,
+//!   batch 1, fusion and encoders included;
+//! - `train`: one training step (forward, backward, Adam) at the training batch size.
+
+use std::time::Instant;
+
+use anyhow::Result;
+use burn::module::Module;
+use burn::prelude::*;
+use burn::tensor::backend::AutodiffBackend;
+use model::config::SimulatorConfig;
+use model::diffusion::{Noise, SamplerConfig, Schedule};
+use model::layers::{Compute, ConvMode};
+use model::simulator::{Batch, Simulator};
+use model::training::{OptimConfig, Trainer};
+use serde::{Deserialize, Serialize};
+use shared_types::pipeline::SamplerKind;
+
+use crate::backend::{DeviceSpec, OnAutodiff};
+
+/// One measurement.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Row {
+    pub preset: String,
+    pub device: String,
+    pub what: String,
+    pub batch: usize,
+    /// Median wall time.
+    pub ms: f64,
+    /// Counted FLOPs over the median time, when the FLOPs are counted.
+    pub tflops: Option<f64>,
+    pub conv: ConvMode,
+    pub compute: Compute,
+}
+
+pub struct ModelBench {
+    pub preset: String,
+    pub device: DeviceSpec,
+    pub conv: ConvMode,
+    pub compute: Compute,
+    pub batches: Vec<usize>,
+    pub train_batch: usize,
+    pub clip_steps: Vec<usize>,
+    pub repeats: usize,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+/// Times `f` (after a warm-up call), waiting for the device after each call.
+fn time<B: Backend>(device: &B::Device, repeats: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    let _ = B::sync(device);
+    median(
+        (0..repeats)
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                let _ = B::sync(device);
+                t.elapsed().as_secs_f64() * 1e3
+            })
+            .collect(),
+    )
+}
+
+fn random_batch<B: Backend>(cfg: &SimulatorConfig, b: usize, device: &B::Device) -> Batch<B> {
+    let (t, s) = (cfg.history + cfg.horizon, cfg.image_size);
+    let mut noise = Noise::new(1);
+    Batch {
+        frames: noise.normal::<B, 5>([b, t, 3, s, s], device).clamp(-1.0, 1.0),
+        signals: cfg.modalities.iter().map(|m| noise.normal::<B, 3>([b, t, m.frame_dim()], device)).collect(),
+        present: Tensor::from_bool(TensorData::new(vec![true; b * cfg.modalities.len()], [b, cfg.modalities.len()]), device),
+    }
+}
+
+impl OnAutodiff for ModelBench {
+    type Output = Result<Vec<Row>>;
+
+    fn run<AB: AutodiffBackend>(self, device: AB::Device) -> Self::Output {
+        type Inner<AB> = <AB as AutodiffBackend>::InnerBackend;
+        let cfg = SimulatorConfig::preset(&self.preset)?.with_conv(self.conv, self.compute);
+        let row = |what: &str, batch: usize, ms: f64, flops: Option<u64>| Row {
+            preset: self.preset.clone(),
+            device: self.device.to_string(),
+            what: what.into(),
+            batch,
+            ms,
+            tflops: flops.map(|f| f as f64 / (ms / 1e3) / 1e12),
+            conv: self.conv,
+            compute: self.compute,
+        };
+        let mut rows = Vec::new();
+        let sim: Simulator<Inner<AB>> = cfg.init(&device);
+        let schedule = Schedule::cosine(cfg.diffusion.timesteps);
+        for &b in &self.batches {
+            let batch = random_batch::<Inner<AB>>(&cfg, b, &device);
+            let h = cfg.history;
+            let t = h + cfg.horizon;
+            let context = batch.frames.clone().slice(s![.., 0..h, .., .., ..]);
+            let noisy = batch.frames.clone().slice(s![.., h..t, .., .., ..]);
+            let tokens = Tensor::<Inner<AB>, 3>::zeros([b, cfg.condition_tokens(), cfg.feature_dim], &device);
+            let ms = time::<Inner<AB>>(&device, self.repeats, || {
+                let _ = sim.denoise(noisy.clone(), context.clone(), &vec![500; b], tokens.clone());
+            });
+            rows.push(row("denoise", b, ms, Some(cfg.unet.flops(b))));
+            tracing::info!(batch = b, ms, "denoising step");
+        }
+        // One clip, end to end through the model (encoders, fusion, sampling), batch 1.
+        let batch = random_batch::<Inner<AB>>(&cfg, 1, &device);
+        for &steps in &self.clip_steps {
+            let sampler = SamplerConfig { kind: SamplerKind::DpmSolver2M, steps, eta: 0.0 };
+            let ms = time::<Inner<AB>>(&device, self.repeats.min(5), || {
+                let h = cfg.history;
+                let z = sim.frame_features(batch.frames.clone().slice(s![.., 0..h, .., .., ..]));
+                let feats: Vec<_> = batch.signals.iter().enumerate().map(|(i, x)| sim.encode(i, x.clone()).0).collect();
+                let cond = sim.condition(Tensor::stack::<4>(feats, 2), batch.present.clone(), z);
+                let context = batch.frames.clone().slice(s![.., 0..h, .., .., ..]);
+                let _ = sim.sample(context, cond.tokens, &schedule, sampler, &mut Noise::new(3));
+            });
+            rows.push(row(&format!("clip@{steps}"), 1, ms, Some(cfg.unet.flops(1) * steps as u64)));
+            tracing::info!(steps, ms, "clip");
+        }
+        drop(sim);
+        if self.train_batch > 0 {
+            let model: Simulator<AB> = cfg.init(&device);
+            let mut trainer = Trainer::<AB>::new(model, OptimConfig::default(), 0);
+            let batch = random_batch::<AB>(&cfg, self.train_batch, &device);
+            let ms = time::<AB>(&device, self.repeats.min(5), || {
+                trainer.step(&batch);
+            });
+            // Forward, and backward at twice its cost.
+            rows.push(row("train step", self.train_batch, ms, Some(3 * cfg.unet.flops(self.train_batch))));
+            tracing::info!(batch = self.train_batch, ms, params = trainer.model.num_params(), "training step");
+        }
+        Ok(rows)
+    }
+}
