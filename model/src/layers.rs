@@ -199,7 +199,7 @@ impl<B: Backend> Conv2d<B> {
         let cols = if k == 1 {
             if s == 1 { x } else { x.slice(s![.., .., 0..h;2, 0..w;2]) }
         } else {
-            let xp = x.pad([(1, 1), (1, 1)], burn::tensor::ops::PadMode::Constant(0.0));
+            let xp = pad_zeros(x, [(0, 0), (0, 0), (1, 1), (1, 1)]);
             let mut views = Vec::with_capacity(9);
             for dy in 0..3 {
                 for dx in 0..3 {
@@ -252,7 +252,7 @@ impl<B: Backend> TemporalConv<B> {
         }
         // Three shifted copies in time, then one product over (shift, channel).
         let xc = self.compute.cast(x);
-        let xp = xc.pad([(1, 1), (0, 0), (0, 0), (0, 0)], burn::tensor::ops::PadMode::Constant(0.0));
+        let xp = pad_zeros(xc, [(0, 0), (1, 1), (0, 0), (0, 0), (0, 0)]);
         let views: Vec<_> = (0..3).map(|k| xp.clone().slice(s![.., k..k + t, .., .., ..])).collect();
         // [B, T, 3, C, HW] → [B*T, 3C, HW]
         let cols = Tensor::stack::<6>(views, 2).reshape([b * t, 3 * c, h * w]);
@@ -261,6 +261,15 @@ impl<B: Backend> TemporalConv<B> {
         let y = self.compute.output(y).reshape([b, t, o, h, w]);
         y + self.bias.val().reshape([1, 1, o, 1, 1])
     }
+}
+
+/// Zero padding in the tensor's own dtype: burn's `pad` fills an f32 tensor and assigns the
+/// input into it, which the fusing GPU backends reject for a bf16 input.
+fn pad_zeros<B: Backend, const D: usize>(x: Tensor<B, D>, pads: [(usize, usize); D]) -> Tensor<B, D> {
+    let dims = x.dims();
+    let padded: [usize; D] = std::array::from_fn(|i| dims[i] + pads[i].0 + pads[i].1);
+    let ranges: [std::ops::Range<usize>; D] = std::array::from_fn(|i| pads[i].0..pads[i].0 + dims[i]);
+    Tensor::zeros(padded, (&x.device(), x.dtype())).slice_assign(ranges, x)
 }
 
 /// Group normalization, `Y = (X − μ_g) / √(σ²_g + ε) · γ + β` over groups of channels (with
@@ -347,6 +356,50 @@ mod tests {
             let err = (native - gemm).abs().max().into_scalar();
             assert!(err < 1e-4, "k={k} s={s}: max difference {err}");
         }
+    }
+
+    /// Mixed precision: the operands of a bf16 layer are bf16, its weights and output f32, and the
+    /// result is the f32 one up to bf16 rounding.
+    fn check_bf16_compute<B: Backend>(device: &B::Device) {
+        let x = Tensor::<B, 4>::random([2, 8, 6, 6], Distribution::Normal(0.0, 1.0), device);
+        assert_eq!(Compute::Bf16.cast(x.clone()).dtype(), DType::BF16);
+        assert_eq!(Compute::Bf16.output(Compute::Bf16.cast(x.clone())).dtype(), DType::F32);
+        for mode in [ConvMode::Native, ConvMode::Gemm] {
+            let conv = Conv2d::<B>::new(8, 16, 3, 1, device).with_mode(mode, Compute::F32);
+            let reference = conv.forward(x.clone());
+            let conv = conv.with_mode(mode, Compute::Bf16);
+            let y = conv.forward(x.clone());
+            assert_eq!(conv.weight.val().dtype(), DType::F32, "master weights stay f32");
+            assert_eq!(y.dtype(), DType::F32, "{mode:?}: the result is f32");
+            let rel = ((y - reference.clone()).square().sum() / reference.square().sum()).sqrt().into_scalar().elem::<f32>();
+            assert!(rel > 1e-5 && rel < 2e-2, "{mode:?}: relative error {rel} is not bf16 rounding");
+        }
+        let xt = Tensor::<B, 5>::random([1, 4, 8, 3, 3], Distribution::Normal(0.0, 1.0), device);
+        for mode in [ConvMode::Native, ConvMode::Gemm] {
+            let conv = TemporalConv { mode, ..TemporalConv::<B>::new(8, 8, false, device) };
+            let reference = conv.forward(xt.clone());
+            let y = TemporalConv { compute: Compute::Bf16, ..conv }.forward(xt.clone());
+            assert_eq!(y.dtype(), DType::F32, "{mode:?}: the temporal result is f32");
+            let rel = ((y - reference.clone()).square().sum() / reference.square().sum()).sqrt().into_scalar().elem::<f32>();
+            assert!(rel > 1e-5 && rel < 2e-2, "temporal {mode:?}: relative error {rel}");
+        }
+        let q = Tensor::<B, 3>::random([2, 10, 16], Distribution::Normal(0.0, 1.0), device);
+        let a32 = attention(q.clone(), q.clone(), q.clone(), 2, Compute::F32);
+        let a16 = attention(q.clone(), q.clone(), q, 2, Compute::Bf16);
+        assert_eq!(a16.dtype(), DType::F32);
+        let rel = ((a16 - a32.clone()).square().sum() / a32.square().sum()).sqrt().into_scalar().elem::<f32>();
+        assert!(rel > 1e-5 && rel < 2e-2, "attention: relative error {rel}");
+    }
+
+    #[test]
+    fn bf16_compute_casts_operands_and_keeps_f32_weights() {
+        check_bf16_compute::<TestBackend>(&Default::default());
+    }
+
+    #[cfg(feature = "cuda")]
+    #[test]
+    fn bf16_compute_on_cuda() {
+        check_bf16_compute::<burn::backend::Cuda>(&Default::default());
     }
 
     #[test]
