@@ -10,6 +10,7 @@
 //! - [`frame_encoder`]: the frozen frame encoder that gives `z_x`.
 //! - [`video`]: the factorised 3D UNet (§2.3).
 //! - [`checkpoint`]: per-part safetensors checkpoints.
+//! - [`metrics`]: MSE, PSNR, SSIM and their confidence intervals; [`perceptual`]: LPIPS and FVD.
 
 pub mod anchor;
 pub mod checkpoint;
@@ -21,6 +22,7 @@ pub mod fusion;
 pub mod interaction;
 pub mod layers;
 pub mod metrics;
+pub mod perceptual;
 pub mod simulator;
 pub mod training;
 pub mod video;

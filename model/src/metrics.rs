@@ -163,6 +163,21 @@ pub struct Summary {
     pub lpips: Option<Estimate>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub frame_lpips: Option<Vec<Estimate>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fvd: Option<Fvd>,
+    /// Why a metric is missing (weights not installed, too few frames).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub notes: Vec<String>,
+}
+
+/// FVD of an evaluation run, with the protocol it was computed under.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Fvd {
+    pub fvd: f64,
+    pub clips: usize,
+    /// Frames per video given to I3D (context and predicted frames together).
+    pub frames: usize,
+    pub protocol: String,
 }
 
 pub fn summarize(clips: &[ClipScores]) -> Summary {
@@ -192,6 +207,8 @@ pub fn summarize(clips: &[ClipScores]) -> Summary {
         frame_ssim: per_frame(&|c, k| c.frame_ssim[k]),
         lpips,
         frame_lpips,
+        fvd: None,
+        notes: Vec::new(),
     }
 }
 
@@ -220,7 +237,7 @@ mod tests {
     #[test]
     fn ssim_falls_with_structure_lost() {
         let (h, w) = (16, 16);
-        let a: Vec<f64> = (0..3 * h * w).map(|i| ((i % w) as f64 / w as f64)).collect();
+        let a: Vec<f64> = (0..3 * h * w).map(|i| (i % w) as f64 / w as f64).collect();
         let noisy: Vec<f64> = a
             .iter()
             .enumerate()

@@ -58,6 +58,13 @@ fn resolve_paths(p: &mut Pipeline, base: &Path) {
         for path in [&mut s.binary, &mut s.checkpoint, &mut s.output, &mut s.replay].into_iter().flatten() {
             resolve(base, path);
         }
+        if let Some(w) = &mut s.weights {
+            if w.as_os_str() == "default" {
+                *w = crate::weights::default_dir();
+            } else {
+                resolve(base, w);
+            }
+        }
     }
 }
 

@@ -14,9 +14,9 @@ use crate::service::scorer::ScoresFile;
 pub const MAX_STRIPS: usize = 24;
 const SCALE: usize = 4;
 
-/// `strips/clip_<id>.png`: one row of context frames, one of predicted, one of true frames.
+/// `strips/clip_<id>.png` for a scored clip (at most [`MAX_STRIPS`] per report).
 #[allow(clippy::too_many_arguments)]
-pub fn write_strip(
+pub fn write_clip_strip(
     dir: &Path,
     s: &ClipScores,
     context: Option<&[u8]>,
@@ -31,18 +31,29 @@ pub fn write_strip(
     if std::fs::read_dir(&strips)?.count() >= MAX_STRIPS {
         return Ok(());
     }
+    let title = format!("clip {}  mse {:.4}  psnr {:.1}  {}", s.clip_id, s.mse, s.psnr, s.modalities);
+    write_strip(&strips.join(format!("clip_{}.png", s.clip_id)), &title, context, pred, truth, f, h, w)
+}
+
+/// A PNG of one clip: a row of context frames, one of predicted, one of true frames (u8 CHW).
+#[allow(clippy::too_many_arguments)]
+pub fn write_strip(
+    path: &Path,
+    title: &str,
+    context: Option<&[u8]>,
+    pred: &[u8],
+    truth: &[u8],
+    f: usize,
+    h: usize,
+    w: usize,
+) -> std::io::Result<()> {
     let n = 3 * h * w;
     let hx = context.map_or(0, |c| c.len() / n);
     let (cell_w, cell_h) = (w * SCALE + 4, h * SCALE + 4);
     let label = 96;
     let cols = f.max(hx);
     let mut c = Canvas::new(label + cols * cell_w, 3 * cell_h + 16);
-    c.text(
-        2,
-        2,
-        &format!("clip {}  mse {:.4}  psnr {:.1}  {}", s.clip_id, s.mse, s.psnr, s.modalities),
-        [0, 0, 0],
-    );
+    c.text(2, 2, title, [0, 0, 0]);
     let rows: [(&str, Option<&[u8]>, usize); 3] =
         [("context", context, hx), ("predicted", Some(pred), f), ("truth", Some(truth), f)];
     for (r, (name, data, count)) in rows.iter().enumerate() {
@@ -54,14 +65,14 @@ pub fn write_strip(
             }
         }
     }
-    c.save(&strips.join(format!("clip_{}.png", s.clip_id)))
+    c.save(path)
 }
 
 fn row(out: &mut String, name: &str, e: &Estimate) {
     let _ = writeln!(out, "| {name} | {:.4} | ± {:.4} |", e.mean, e.ci95);
 }
 
-/// `report.md` and `drift.png`.
+/// `report.md`, `scores.json` and `drift.png`.
 pub fn write_report(dir: &Path, file: &ScoresFile, pipeline: &Pipeline) -> std::io::Result<()> {
     std::fs::create_dir_all(dir)?;
     let s = &file.summary;
@@ -88,10 +99,21 @@ pub fn write_report(dir: &Path, file: &ScoresFile, pipeline: &Pipeline) -> std::
     row(&mut out, "MSE ↓", &s.mse);
     row(&mut out, "PSNR ↑ (dB)", &s.psnr);
     row(&mut out, "SSIM ↑", &s.ssim);
-    if let Some(l) = &s.lpips {
-        row(&mut out, "LPIPS ↓", l);
-    } else {
-        out.push_str("| LPIPS ↓ | not computed | install the weights with `mmsim weights lpips` |\n");
+    match &s.lpips {
+        Some(l) => row(&mut out, "LPIPS ↓", l),
+        None => out.push_str("| LPIPS ↓ | not computed | see the notes below |\n"),
+    }
+    match &s.fvd {
+        Some(f) => {
+            let _ = writeln!(out, "| FVD ↓ | {:.2} | one value per run |", f.fvd);
+        }
+        None => out.push_str("| FVD ↓ | not computed | see the notes below |\n"),
+    }
+    if let Some(f) = &s.fvd {
+        let _ = writeln!(out, "\nFVD protocol: {} ({} clips of {} frames).", f.protocol, f.clips, f.frames);
+    }
+    for note in &s.notes {
+        let _ = writeln!(out, "\n> {note}");
     }
     // By the set of modalities that conditioned each clip (a killed encoder shows here).
     let mut groups: std::collections::BTreeMap<String, Vec<ClipScores>> = Default::default();
@@ -131,6 +153,7 @@ pub fn write_report(dir: &Path, file: &ScoresFile, pipeline: &Pipeline) -> std::
     }
     out.push_str("\n![temporal drift](drift.png)\n\nStrips (context | predicted | truth): `strips/`.\n");
     std::fs::write(dir.join("report.md"), out)?;
+    std::fs::write(dir.join("scores.json"), serde_json::to_string_pretty(file).map_err(std::io::Error::other)?)?;
     let series = |name: &'static str, v: &[Estimate]| Series {
         label: name,
         points: v.iter().enumerate().map(|(k, e)| ((k + 1) as f64, e.mean)).collect(),

@@ -97,7 +97,8 @@ pub struct ServiceSection {
     pub dtypes: Option<Vec<String>>,
     /// Pattern source: how many messages to send.
     pub count: Option<u64>,
-    /// Pattern source: pause between messages.
+    /// Pattern source: pause between messages. Ingest: one clip every this many milliseconds
+    /// (overrides `rate`), so that latency is measured without queueing.
     pub interval_ms: Option<u64>,
     /// Recorder: the MCAP file to write.
     pub output: Option<PathBuf>,
@@ -105,6 +106,9 @@ pub struct ServiceSection {
     pub passes: Option<u32>,
     /// Ingest: publish a recorded MCAP file instead of the clip dataset (`mmsim replay`).
     pub replay: Option<PathBuf>,
+    /// Scorer: the directory of `mmsim weights` (LPIPS and FVD networks); `"default"` is
+    /// `$MMSIM_WEIGHTS` or `~/.local/share/mmsim/weights`. Unset: no perceptual metrics.
+    pub weights: Option<PathBuf>,
 }
 
 fn default_true() -> bool {
@@ -290,6 +294,7 @@ pub struct ServiceConfig {
     pub interval_ms: u64,
     pub output: Option<PathBuf>,
     pub passes: u32,
+    pub weights: Option<PathBuf>,
     pub replay: Option<PathBuf>,
     /// Index of the `[[service]]` table in the file, for error locations.
     pub index: usize,
@@ -723,6 +728,7 @@ fn check(raw: &PipelineFile, p: &mut Problems) -> Pipeline {
             output: s.output.clone(),
             passes: s.passes.unwrap_or(1),
             replay: s.replay.clone(),
+            weights: s.weights.clone(),
             index: i,
         });
     }

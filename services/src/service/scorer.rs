@@ -1,7 +1,8 @@
 //! `scorer`: MSE, PSNR and SSIM of each clip's predicted frames against the true ones (the
 //! context frames are not scored), published per clip on `metrics` (JSON); at the end of the
 //! stream, the aggregate with confidence intervals in `scores.json` and, with `[run].report`,
-//! the report.
+//! the report. With a `weights` directory, also LPIPS per predicted frame and FVD per run
+//! ([`crate::perceptual`]).
 
 use std::collections::BTreeMap;
 
@@ -10,6 +11,7 @@ use serde::{Deserialize, Serialize};
 use shared_types::topic::TopicKind;
 use shared_types::{DType, Stage, TensorHeader};
 
+use crate::perceptual::Perceptual;
 use super::{Context, Flow, Handler, Inputs, Outputs, ServiceError, serve};
 use crate::transport::{AnyPublisher, AnySubscriber, now_ns};
 
@@ -71,6 +73,12 @@ pub fn run(ctx: &Context) -> Result<(), ServiceError> {
         context: BTreeMap::new(),
         reports: Vec::new(),
         ended: false,
+        perceptual: match &ctx.config.weights {
+            Some(dir) => Perceptual::load(dir).map_err(|e| ServiceError::Failed(format!("{e:#}")))?,
+            None => Perceptual::off(
+                "LPIPS and FVD not computed: the scorer has no `weights` directory (run `mmsim weights i3d lpips`, then set `weights = \"default\"` in its section)",
+            ),
+        },
     };
     ctx.mark_ready()?;
     outputs.handshake()?;
@@ -87,6 +95,7 @@ struct Scorer<'c> {
     context: BTreeMap<u64, Vec<u8>>,
     reports: Vec<ClipReport>,
     ended: bool,
+    perceptual: Perceptual,
 }
 
 impl Scorer<'_> {
@@ -122,6 +131,8 @@ impl Scorer<'_> {
             }
             let mut scores = score_clip(clip, &pred, &truth, f, hh, ww);
             scores.modalities = h.mask().to_string();
+            scores.frame_lpips = self.perceptual.frame_lpips(&pred, &truth, f, hh, ww);
+            self.perceptual.add_clip(self.context.get(&clip).map(Vec::as_slice), &pred, &truth, f, hh, ww);
             let mut hdr = h;
             hdr.stamp_started(Stage::Scorer, started);
             let done = now_ns();
@@ -132,7 +143,7 @@ impl Scorer<'_> {
             outputs.note_stage(now_ns() - started);
             if let Some(dir) = &self.ctx.pipeline.run.report {
                 let context = self.context.remove(&clip);
-                crate::report::write_strip(dir, &report.scores, context.as_deref(), &pred, &truth, f, hh, ww)
+                crate::report::write_clip_strip(dir, &report.scores, context.as_deref(), &pred, &truth, f, hh, ww)
                     .map_err(|e| {
                         ServiceError::Failed(format!("cannot write the strip of clip {clip}: {e}"))
                     })?;
@@ -144,9 +155,11 @@ impl Scorer<'_> {
         Ok(())
     }
 
-    fn finish(self, outputs: &mut Outputs) -> Result<(), ServiceError> {
+    fn finish(mut self, outputs: &mut Outputs) -> Result<(), ServiceError> {
         let clips: Vec<ClipScores> = self.reports.iter().map(|r| r.scores.clone()).collect();
-        let summary = model::metrics::summarize(&clips);
+        let mut summary = model::metrics::summarize(&clips);
+        summary.fvd = self.perceptual.fvd();
+        summary.notes = std::mem::take(&mut self.perceptual.notes);
         let file = ScoresFile { clips: self.reports.clone(), summary: summary.clone() };
         self.ctx.run.write_json("scores.json", &file)?;
         if let Some(dir) = &self.ctx.pipeline.run.report {
