@@ -227,3 +227,77 @@ fn after_a_sigkill_the_recording_is_recoverable_to_its_last_closed_chunk() {
     let pred = ours.iter().filter(|r| r.topic == "video/predicted").count() as u64;
     assert_eq!(pred, n, "both readers recover the same messages");
 }
+
+#[test]
+fn the_robustness_study_stops_and_starts_encoders_of_one_running_pipeline() {
+    let f = fixture();
+    let s = Scratch::new();
+    let p = s.write("pipeline.toml", &pipeline(f, "\"fast\"", "on-failure", ""));
+    let out = s.path("robustness");
+    let log = std::fs::File::create(s.path("up.log")).unwrap();
+    let status = s
+        .cmd(&["robustness", p.to_str().unwrap(), "--clips", "2", "--out", out.to_str().unwrap(), "--quiet"])
+        .stderr(log)
+        .status()
+        .unwrap();
+    assert!(status.success(), "{}", s.up_log());
+    let rows: Vec<Value> = serde_json::from_str(&std::fs::read_to_string(out.join("robustness.json")).unwrap()).unwrap();
+    assert_eq!(rows.len(), 15, "all sensors, four removed, four alone, six pairs");
+    let order = ["hand_pose", "hand_force", "body_pose", "emg"];
+    for row in &rows {
+        let mut wanted: Vec<&str> = row["wanted"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
+        wanted.sort_by_key(|m| order.iter().position(|o| o == m));
+        let fused = row["fused"].as_array().unwrap();
+        assert_eq!(fused.len(), 2, "{}: every clip of the pass is scored", row["condition"]);
+        for f in fused {
+            assert_eq!(f.as_str().unwrap(), wanted.join("+"), "{}: fused exactly the running encoders", row["condition"]);
+        }
+    }
+    // One process set served every pass: the run has a single scorer whose clips span all passes.
+    assert_eq!(scored_ids(&scores(&s)).len(), 30);
+    let md = std::fs::read_to_string(out.join("robustness.md")).unwrap();
+    assert!(md.contains("| Hand pose only | hand_pose | 2 |"), "{md}");
+}
+
+/// Issue 4: the actions matter. A tiny model trained briefly on the synthetic world predicts the
+/// held-out subject better with its sensors than the same net with every modality masked (which
+/// training also sees, through whole-action dropout).
+#[test]
+fn a_briefly_trained_model_beats_its_no_action_baseline_on_the_held_out_subject() {
+    let f = fixture();
+    let s = Scratch::new();
+    let frames = f.checkpoint.parent().unwrap().join("frames");
+    let cfg = s.write(
+        "train.toml",
+        &format!(
+            "preset = \"tiny\"\nsteps = 400\nbatch_size = 8\nval_clips = 4\ncheckpoint_every = 400\nvalidate_every = 400\nframe_encoder = \"{}\"\n\n[optim]\nlearning_rate = 3e-3\nema_after = 50\n",
+            frames.display()
+        ),
+    );
+    let ckpt = s.path("ckpt");
+    let out = s.cmd(&["train", "--config", cfg.to_str().unwrap(), "--data", f.data.to_str().unwrap(), "--out", ckpt.to_str().unwrap()]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let fixture_with = Fixture { _scratch: Scratch::new(), data: f.data.clone(), checkpoint: ckpt };
+    let eval = |name: &str, text: String| -> f64 {
+        let p = s.write(&format!("{name}.toml"), &text);
+        let report = s.path(name);
+        let out = s.cmd(&["eval", p.to_str().unwrap(), "--split", "test", "--report", report.to_str().unwrap(), "--quiet"]).output().unwrap();
+        assert!(out.status.success(), "{name}: {}", String::from_utf8_lossy(&out.stderr));
+        let sc: Value = serde_json::from_str(&std::fs::read_to_string(report.join("scores.json")).unwrap()).unwrap();
+        sc["summary"]["mse"]["mean"].as_f64().unwrap()
+    };
+    let with_sensors = pipeline(&fixture_with, "\"fast\"", "on-failure", "").replace("steps = 3", "steps = 10");
+    // The same pipeline without encoders: fusion gets no features and fuses none.
+    let mut without = with_sensors.replace("kind = \"encoder\"\n", "kind = \"encoder\"\nenabled = false\n");
+    without = without.replace(
+        "inputs = [\"video/context\", \"feature/hand_pose\", \"feature/hand_force\", \"feature/body_pose\", \"feature/emg\"]",
+        "inputs = [\"video/context\"]",
+    );
+    assert_ne!(with_sensors, without);
+    let mse_with = eval("with-sensors", with_sensors);
+    let mse_without = eval("no-action", without);
+    assert!(
+        mse_with < 0.9 * mse_without,
+        "held-out MSE with sensors {mse_with:.5} is not 10 % below the no-action baseline's {mse_without:.5}"
+    );
+}

@@ -16,9 +16,9 @@ use serde::{Deserialize, Serialize};
 use crate::diffusion::{Noise, Schedule};
 use crate::simulator::{Batch, Simulator};
 
-/// Optimisation settings.
+/// Optimisation settings; a key left out of a configuration file keeps its default.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct OptimConfig {
     pub learning_rate: f64,
     pub beta1: f32,

@@ -8,6 +8,9 @@
 //! - [`supervisor`]: `mmsim up`: starts, reaps, restarts, swaps and stops the service processes.
 //! - [`service`]: the service processes, one file each.
 //! - [`data`]: ActionSense recordings, clip datasets and the synthetic world.
+//! - [`robustness`]: `mmsim robustness`, the missing-modality study on a running pipeline.
+//! - [`weights`]: `mmsim weights`, the pretrained networks of LPIPS and FVD.
+//! - [`perceptual`]: the scorer's LPIPS and FVD with those networks.
 //! - [`doctor`]: `mmsim doctor`.
 //! - [`bench`]: `mmsim bench`.
 //! - [`cli`], [`commands`]: the command line and what each subcommand does.
@@ -20,13 +23,16 @@ pub mod commands;
 pub mod data;
 pub mod doctor;
 pub mod geometry;
+pub mod perceptual;
 pub mod pipeline_file;
 pub mod plan;
 pub mod plot;
 pub mod record;
 pub mod report;
+pub mod robustness;
 pub mod run_dir;
 pub mod service;
 pub mod supervisor;
 pub mod train;
 pub mod transport;
+pub mod weights;

@@ -87,6 +87,8 @@ pub struct RunState {
 pub enum Request {
     Swap { service: String, with: String },
     Stop { service: String },
+    /// Start a stopped (or ended) service again.
+    Start { service: String },
 }
 
 /// The answer to a [`Request`].
@@ -415,6 +417,10 @@ impl Supervisor {
                     let reply = self.stop_service(&service);
                     send_reply(stream, &reply);
                 }
+                Ok(Request::Start { service }) => {
+                    let reply = self.start_service(&service)?;
+                    send_reply(stream, &reply);
+                }
                 Ok(Request::Swap { service, with }) => {
                     if let Err(reply) =
                         self.begin_swap(&service, &with, stream.try_clone().expect("clone socket"))
@@ -440,6 +446,20 @@ impl Supervisor {
             }
             None => Reply { ok: true, message: format!("`{service}` is not running") },
         }
+    }
+
+    fn start_service(&mut self, service: &str) -> Result<Reply, SupervisorError> {
+        let Some(idx) = self.slots.iter().position(|s| s.config.name == service) else {
+            return Ok(Reply { ok: false, message: format!("no service `{service}` in this run") });
+        };
+        if self.slots[idx].current.is_some() {
+            return Ok(Reply { ok: true, message: format!("`{service}` is already running") });
+        }
+        // Resources of the stopped process must be gone before the new one opens its ports.
+        self.cleanup_dead_nodes();
+        self.slots[idx].generation += 1;
+        self.start(idx)?;
+        Ok(Reply { ok: true, message: format!("`{service}` started as `{}`", self.slots[idx].status.instance) })
     }
 
     fn begin_swap(&mut self, service: &str, with: &str, client: UnixStream) -> Result<(), Reply> {

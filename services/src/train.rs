@@ -5,7 +5,8 @@
 //! - `config.json` and one safetensors file per part: the EMA weights, which the services load;
 //! - `train/`: the online weights (same parts), the optimizer state (`optimizer.mpk`, keyed by
 //!   parameter path in `optimizer_paths.json`), and `state.json` (step, EMA updates);
-//! - `loss.csv`, `loss.png`.
+//! - `loss.csv`, `loss.png`;
+//! - `samples/step_<n>.png`: at every checkpoint, the EMA model's prediction of one held-out clip.
 
 use std::collections::HashMap;
 use std::io::Write as _;
@@ -20,6 +21,7 @@ use burn::record::{FullPrecisionSettings, NamedMpkFileRecorder, Recorder};
 use burn::tensor::backend::AutodiffBackend;
 use burn_store::ModuleSnapshot;
 use model::checkpoint::{self, Part};
+use model::diffusion::{Noise, SamplerConfig};
 use model::config::SimulatorConfig;
 use model::frame_encoder::FrameEncoder;
 use model::simulator::Simulator;
@@ -28,9 +30,10 @@ use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
+use shared_types::pipeline::SamplerKind;
 
 use crate::backend::{DeviceSpec, OnAutodiff};
-use crate::batches::{batch, check_compatible};
+use crate::batches::{batch, check_compatible, unit_to_pixels};
 use crate::data::clips::{ClipDataset, Split};
 use crate::plot::{Series, line_plot};
 
@@ -242,6 +245,8 @@ fn train<B: AutodiffBackend>(job: TrainJob, device: B::Device) -> Result<Vec<Ste
         if trainer.step % job.file.checkpoint_every == 0 || last {
             save(&trainer, &job.out)?;
             plot_losses(&csv_path, &job.out.join("loss.png"))?;
+            let shown = val_idx.first().copied().unwrap_or(train_idx[0]);
+            write_sample(&trainer, &data, shown, &job.out, &device)?;
         }
     }
     pb.finish_and_clear();
@@ -272,6 +277,40 @@ fn validate<B: AutodiffBackend>(
         sum.align += l.align * w;
     }
     Ok(sum)
+}
+
+/// `samples/step_<n>.png`: the EMA model's prediction of `clip` with every modality present
+/// (DPM-Solver++ at 20 steps, fixed noise), so a run shows what it has learned as it goes.
+fn write_sample<B: AutodiffBackend>(
+    trainer: &Trainer<B>,
+    data: &ClipDataset,
+    clip: usize,
+    out: &Path,
+    device: &B::Device,
+) -> Result<()> {
+    let mut sim = trainer.ema.clone();
+    sim.config = trainer.model.config.clone();
+    let cfg = &sim.config;
+    let (h, t, size) = (cfg.history, cfg.history + cfg.horizon, cfg.image_size);
+    let present = vec![vec![true; cfg.modalities.len()]];
+    let b = batch::<B::InnerBackend>(&[data.read_normalized(clip)?], cfg, &present, device);
+    let context = b.frames.clone().slice(s![.., 0..h, .., .., ..]);
+    let features: Vec<_> = b.signals.iter().enumerate().map(|(i, x)| sim.encode(i, x.clone()).0).collect();
+    let cond = sim.condition(Tensor::stack::<4>(features, 2), b.present.clone(), sim.frame_features(context.clone()));
+    let sampler = SamplerConfig { kind: SamplerKind::DpmSolver2M, steps: 20, eta: 0.0 };
+    let pred = sim.sample(context.clone(), cond.tokens, &trainer.schedule, sampler, &mut Noise::new(7));
+    let pixels = |x: Tensor<B::InnerBackend, 5>| -> Result<Vec<u8>> {
+        let v = x.into_data().convert::<f32>().to_vec::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        Ok(unit_to_pixels(&v))
+    };
+    let truth = pixels(b.frames.slice(s![.., h..t, .., .., ..]))?;
+    let (context, pred) = (pixels(context)?, pixels(pred)?);
+    let dir = out.join("samples");
+    std::fs::create_dir_all(&dir)?;
+    let title = format!("step {}  clip {clip}", trainer.step);
+    let path = dir.join(format!("step_{:06}.png", trainer.step));
+    crate::report::write_strip(&path, &title, Some(&context), &pred, &truth, cfg.horizon, size, size)
+        .with_context(|| format!("cannot write `{}`", path.display()))
 }
 
 fn save<B: AutodiffBackend>(trainer: &Trainer<B>, out: &Path) -> Result<()> {

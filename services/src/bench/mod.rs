@@ -1,6 +1,7 @@
 //! `mmsim bench`: measurements, printed as Markdown tables or JSON.
 
 pub mod model;
+pub mod pipeline;
 pub mod transport;
 
 use std::process::ExitCode;

@@ -2,7 +2,7 @@
 
 pub(crate) mod data;
 mod model;
-mod runtime;
+pub(crate) mod runtime;
 
 use std::process::ExitCode;
 
@@ -16,6 +16,12 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
         Command::Up(args) => runtime::up(args),
         Command::Replay(args) => runtime::replay(args),
         Command::Eval(args) => runtime::eval(args),
+        Command::Robustness(args) => {
+            let pipeline = crate::pipeline_file::load(&args.pipeline)?;
+            let path = crate::robustness::run(pipeline, args.clips, &args.out, args.quiet)?;
+            println!("robustness tables: {}", path.display());
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Ps(args) => runtime::ps(args),
         Command::Top(args) => runtime::top(args),
         Command::Stop(args) => runtime::stop(args),
@@ -28,9 +34,11 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
         Command::Train(args) => model::train(args),
         Command::ModelInfo(args) => model::info(args),
         Command::Quickstart(args) => model::quickstart(args),
+        Command::Weights(args) => crate::weights::run(args),
         Command::Service(args) => runtime::service(args),
         Command::Bench(BenchCommand::Transport(args)) => crate::bench::transport::run(args),
         Command::Bench(BenchCommand::TransportPeer(args)) => crate::bench::transport::peer(args),
         Command::Bench(BenchCommand::Model(args)) => crate::bench::run_model(args),
+        Command::Bench(BenchCommand::Pipeline(args)) => crate::bench::pipeline::run(args),
     }
 }

@@ -57,6 +57,15 @@ pub fn up(args: UpArgs) -> Result<ExitCode> {
 
 /// Runs a prepared pipeline to its end; returns the exit code and the run directory.
 pub fn run_pipeline(pipeline: Pipeline, quiet: bool) -> Result<(ExitCode, RunDir)> {
+    run_pipeline_with(pipeline, quiet, |_| {})
+}
+
+/// [`run_pipeline`], calling `started` with the run directory once the services are spawned.
+pub fn run_pipeline_with(
+    pipeline: Pipeline,
+    quiet: bool,
+    started: impl FnOnce(&RunDir),
+) -> Result<(ExitCode, RunDir)> {
     let geometry = crate::geometry::of_pipeline(&pipeline)?;
     let plan = TopicPlan::derive(&pipeline, geometry.as_ref())?;
     let run = RunDir::create(&run_dir::base_dir())?;
@@ -65,6 +74,7 @@ pub fn run_pipeline(pipeline: Pipeline, quiet: bool) -> Result<(ExitCode, RunDir
     let live = !quiet && std::io::IsTerminal::is_terminal(&std::io::stderr());
     let dir = run.clone();
     let sup = Supervisor::new(run, pipeline, &plan, UpOptions { exe, env: Vec::new(), live })?;
+    started(&dir);
     let sup_state = run_supervisor(sup)?;
     let failed: Vec<_> = sup_state
         .services

@@ -208,11 +208,16 @@ pub fn run(ctx: &Context) -> Result<(), ServiceError> {
         }
         let start = Instant::now();
         let t0 = idx.first().map_or(0.0, |&i| ds.start_time[i]);
-        for &i in &idx {
+        for (k, &i) in idx.iter().enumerate() {
             if inputs.stop_requested() || ctx.node.wait(Duration::ZERO).is_err() {
                 break 'passes;
             }
-            if let Rate::Multiple(x) = ctx.config.rate {
+            if ctx.config.interval_ms > 0 {
+                let due = start + Duration::from_millis(ctx.config.interval_ms) * k as u32;
+                if ctx.node.wait(due.saturating_duration_since(Instant::now())).is_err() {
+                    break 'passes;
+                }
+            } else if let Rate::Multiple(x) = ctx.config.rate {
                 let due = start + Duration::from_secs_f64(((ds.start_time[i] - t0) / x).clamp(0.0, 1e6));
                 if ctx.node.wait(due.saturating_duration_since(Instant::now())).is_err() {
                     break 'passes;
