@@ -270,7 +270,7 @@ fn a_briefly_trained_model_beats_its_no_action_baseline_on_the_held_out_subject(
     let cfg = s.write(
         "train.toml",
         &format!(
-            "preset = \"tiny\"\nsteps = 400\nbatch_size = 8\nval_clips = 4\ncheckpoint_every = 400\nvalidate_every = 400\nframe_encoder = \"{}\"\n\n[optim]\nlearning_rate = 3e-3\nema_after = 50\n",
+            "preset = \"tiny\"\nsteps = 200\nbatch_size = 8\nval_clips = 4\ncheckpoint_every = 200\nvalidate_every = 200\nframe_encoder = \"{}\"\n\n[optim]\nlearning_rate = 3e-3\nema_after = 50\n",
             frames.display()
         ),
     );

@@ -22,6 +22,7 @@ pub mod fusion;
 pub mod interaction;
 pub mod layers;
 pub mod metrics;
+pub mod parallel;
 pub mod perceptual;
 pub mod simulator;
 pub mod training;

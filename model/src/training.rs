@@ -250,9 +250,19 @@ impl<B: AutodiffBackend> Trainer<B> {
 
     /// One optimisation step on `batch`.
     pub fn step(&mut self, batch: &Batch<B>) -> StepLosses {
+        self.step_reduced(batch, Ok::<_, std::convert::Infallible>).unwrap_or_else(|never| match never {})
+    }
+
+    /// One step whose gradients go through `reduce` (data parallelism's all-reduce, see
+    /// [`crate::parallel`]) before clipping and the update.
+    pub fn step_reduced<E>(
+        &mut self,
+        batch: &Batch<B>,
+        reduce: impl FnOnce(GradientsParams) -> Result<GradientsParams, E>,
+    ) -> Result<StepLosses, E> {
         let losses = self.model.loss(batch, &self.schedule, &mut self.noise);
         let grads = losses.total.backward();
-        let mut grads = GradientsParams::from_grads(grads, &self.model);
+        let mut grads = reduce(GradientsParams::from_grads(grads, &self.model))?;
         let grad_norm = clip_grad_norm::<B, _>(&mut grads, &self.model, self.cfg.grad_clip);
         let model = self.model.clone();
         self.model = self.optim.step(self.cfg.learning_rate, model, grads);
@@ -265,14 +275,14 @@ impl<B: AutodiffBackend> Trainer<B> {
             self.ema = ema_update(self.ema.clone(), &self.model.valid(), warm.clamp(0.0, self.cfg.ema_decay));
         }
         let v = |t: Tensor<B, 1>| t.into_scalar().elem::<f32>();
-        StepLosses {
+        Ok(StepLosses {
             total: v(losses.total),
             vdm: v(losses.vdm),
             ssl: v(losses.ssl),
             norm: v(losses.norm),
             align: v(losses.align),
             grad_norm,
-        }
+        })
     }
 
     /// The EMA model's loss on `batch` at the timesteps `ts`, without a step (for validation),

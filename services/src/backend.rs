@@ -57,6 +57,12 @@ pub trait OnAutodiff {
     fn run<B: AutodiffBackend>(self, device: B::Device) -> Self::Output;
 }
 
+/// Work that trains on several devices of one backend (data parallelism).
+pub trait OnAutodiffDevices {
+    type Output;
+    fn run<B: AutodiffBackend>(self, devices: Vec<B::Device>) -> Self::Output;
+}
+
 #[derive(Debug, thiserror::Error)]
 #[error("device `{0}` needs a build with `--features cuda`; this `mmsim` was built for the CPU only")]
 pub struct NoCuda(pub DeviceSpec);
@@ -86,5 +92,25 @@ pub fn fast_settings(spec: DeviceSpec) -> (model::layers::ConvMode, model::layer
     match spec {
         DeviceSpec::Cpu => (model::layers::ConvMode::Native, model::layers::Compute::F32),
         DeviceSpec::Cuda(_) => (model::layers::ConvMode::Gemm, model::layers::Compute::Bf16),
+    }
+}
+
+/// [`dispatch_autodiff`] for several devices, which must all be CPUs or all be CUDA devices.
+pub fn dispatch_autodiff_devices<W: OnAutodiffDevices>(specs: &[DeviceSpec], work: W) -> anyhow::Result<W::Output> {
+    let cuda: Vec<usize> = specs.iter().filter_map(|s| if let DeviceSpec::Cuda(n) = s { Some(*n) } else { None }).collect();
+    match (cuda.len(), specs.len()) {
+        (_, 0) => anyhow::bail!("no device given"),
+        (0, n) => Ok(work.run::<Autodiff<Cpu>>(vec![Default::default(); n])),
+        #[cfg(feature = "cuda")]
+        (c, n) if c == n => {
+            let mut seen = cuda.clone();
+            seen.sort_unstable();
+            seen.dedup();
+            anyhow::ensure!(seen.len() == n, "the devices {specs:?} name one GPU twice");
+            Ok(work.run::<Autodiff<Gpu>>(cuda.into_iter().map(burn::backend::cuda::CudaDevice::new).collect()))
+        }
+        #[cfg(not(feature = "cuda"))]
+        (c, n) if c == n => Err(NoCuda(specs[0]).into()),
+        _ => anyhow::bail!("the devices {specs:?} mix the CPU and CUDA; data parallelism needs devices of one backend"),
     }
 }

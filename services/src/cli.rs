@@ -315,6 +315,11 @@ pub struct TrainArgs {
     /// `cpu`, `cuda` or `cuda:N`
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Data parallelism: several devices of one backend (`cuda:0,cuda:1`; `cpu,cpu` runs the
+    /// same code path on the CPU). The configuration's `batch_size` is the effective batch,
+    /// split evenly; the learning rate applies to it unchanged.
+    #[arg(long, value_delimiter = ',', conflicts_with = "device")]
+    pub devices: Vec<String>,
 }
 
 #[derive(Debug, Args)]

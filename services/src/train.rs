@@ -24,6 +24,7 @@ use model::checkpoint::{self, Part};
 use model::diffusion::{Noise, SamplerConfig};
 use model::config::SimulatorConfig;
 use model::frame_encoder::FrameEncoder;
+use model::parallel::DataParallel;
 use model::simulator::Simulator;
 use model::training::{OptimConfig, StepLosses, Trainer};
 use rand::seq::SliceRandom;
@@ -32,9 +33,9 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use shared_types::pipeline::SamplerKind;
 
-use crate::backend::{DeviceSpec, OnAutodiff};
+use crate::backend::{DeviceSpec, OnAutodiff, OnAutodiffDevices};
 use crate::batches::{batch, check_compatible, unit_to_pixels};
-use crate::data::clips::{ClipDataset, Split};
+use crate::data::clips::{Clip, ClipDataset, Split};
 use crate::plot::{Series, line_plot};
 
 /// The training configuration file (TOML).
@@ -153,6 +154,8 @@ pub struct TrainJob {
     pub out: PathBuf,
     pub resume: bool,
     pub device: DeviceSpec,
+    /// Several devices: data parallelism ([`model::parallel`]); empty or one: `device`.
+    pub devices: Vec<DeviceSpec>,
     pub progress: bool,
 }
 
@@ -160,11 +163,75 @@ impl OnAutodiff for TrainJob {
     type Output = Result<Vec<StepLosses>>;
 
     fn run<B: AutodiffBackend>(self, device: B::Device) -> Self::Output {
-        train::<B>(self, device)
+        train::<B>(self, vec![device])
     }
 }
 
-fn train<B: AutodiffBackend>(job: TrainJob, device: B::Device) -> Result<Vec<StepLosses>> {
+impl OnAutodiffDevices for TrainJob {
+    type Output = Result<Vec<StepLosses>>;
+
+    fn run<B: AutodiffBackend>(self, devices: Vec<B::Device>) -> Self::Output {
+        train::<B>(self, devices)
+    }
+}
+
+/// The trainer, or its replicas on several devices; it derefs to the lead replica, whose
+/// model is validated, sampled and saved (all replicas hold the same weights).
+enum Engine<B: AutodiffBackend> {
+    One(Trainer<B>),
+    Many(DataParallel<B>),
+}
+
+impl<B: AutodiffBackend> std::ops::Deref for Engine<B> {
+    type Target = Trainer<B>;
+    fn deref(&self) -> &Trainer<B> {
+        match self {
+            Engine::One(t) => t,
+            Engine::Many(p) => &p.replicas[0],
+        }
+    }
+}
+
+impl<B: AutodiffBackend> std::ops::DerefMut for Engine<B> {
+    fn deref_mut(&mut self) -> &mut Trainer<B> {
+        match self {
+            Engine::One(t) => t,
+            Engine::Many(p) => &mut p.replicas[0],
+        }
+    }
+}
+
+impl<B: AutodiffBackend> Engine<B> {
+    /// One step on `clips`; with several devices each takes an equal share.
+    fn train_step(&mut self, clips: &[Clip], present: &[Vec<bool>], device: &B::Device) -> Result<StepLosses> {
+        match self {
+            Engine::One(t) => {
+                let b = batch::<B>(clips, &t.model.config, present, device);
+                Ok(t.step(&b))
+            }
+            Engine::Many(p) => {
+                let k = clips.len() / p.replicas.len();
+                let cfg = p.replicas[0].model.config.clone();
+                let per = p
+                    .step(|i, d| batch::<B>(&clips[i * k..(i + 1) * k], &cfg, &present[i * k..(i + 1) * k], d))
+                    .map_err(|e| anyhow::anyhow!("the gradient all-reduce failed: {e:?}"))?;
+                let n = per.len() as f32;
+                let mean = |f: fn(&StepLosses) -> f32| per.iter().map(f).sum::<f32>() / n;
+                Ok(StepLosses {
+                    total: mean(|l| l.total),
+                    vdm: mean(|l| l.vdm),
+                    ssl: mean(|l| l.ssl),
+                    norm: mean(|l| l.norm),
+                    align: mean(|l| l.align),
+                    grad_norm: per[0].grad_norm,
+                })
+            }
+        }
+    }
+}
+
+fn train<B: AutodiffBackend>(job: TrainJob, devices: Vec<B::Device>) -> Result<Vec<StepLosses>> {
+    let device = devices[0].clone();
     let data = ClipDataset::open(&job.data)?;
     let (conv, compute) = crate::backend::fast_settings(job.device);
     let cfg = job.config.clone().with_conv(conv, compute);
@@ -187,9 +254,23 @@ fn train<B: AutodiffBackend>(job: TrainJob, device: B::Device) -> Result<Vec<Ste
             "no `frame_encoder` in the training file: z_x comes from an untrained, frozen encoder; run `mmsim train-frames` first"
         ),
     }
-    let mut trainer = Trainer::<B>::new(sim, job.file.optim.clone(), job.file.seed);
     let train_dir = job.out.join(TRAIN_DIR);
-    if job.resume && train_dir.join("state.json").exists() {
+    let resuming = job.resume && train_dir.join("state.json").exists();
+    let mut trainer = if devices.len() > 1 {
+        if job.file.batch_size % devices.len() != 0 {
+            bail!("batch_size {} does not split evenly over {} devices", job.file.batch_size, devices.len());
+        }
+        if resuming {
+            bail!("resuming a run on several devices is not implemented yet (the replicas' optimizer state is not restored); resume on one device, or start a new `--out`");
+        }
+        tracing::info!(devices = devices.len(), per_device = job.file.batch_size / devices.len(), "data parallel");
+        let p = DataParallel::new(sim, job.file.optim.clone(), job.file.seed, devices)
+            .map_err(|e| anyhow::anyhow!("cannot set up the devices' collective: {e:?}"))?;
+        Engine::Many(p)
+    } else {
+        Engine::One(Trainer::<B>::new(sim, job.file.optim.clone(), job.file.seed))
+    };
+    if resuming {
         resume(&mut trainer, &job.out)?;
         tracing::info!(step = trainer.step, "resumed");
     }
@@ -218,8 +299,7 @@ fn train<B: AutodiffBackend>(job: TrainJob, device: B::Device) -> Result<Vec<Ste
             clips.push(data.read_normalized(order.pop().expect("refilled"))?);
         }
         let present = trainer.dropout_mask(clips.len());
-        let b = batch::<B>(&clips, &trainer.model.config, &present, &device);
-        let l = trainer.step(&b);
+        let l = trainer.train_step(&clips, &present, &device)?;
         history.push(l);
         let secs = start.elapsed().as_secs_f64();
         writeln!(

@@ -192,7 +192,8 @@ impl ServiceKind {
         match self {
             ServiceKind::Ingest => ((0, Some(0)), (1, None)),
             ServiceKind::Encoder => ((1, Some(1)), (1, Some(1))),
-            ServiceKind::Fusion => ((2, None), (1, Some(1))),
+            // `video/context` alone is the no-action baseline: every modality masked.
+            ServiceKind::Fusion => ((1, None), (1, Some(1))),
             ServiceKind::Sampler => ((2, Some(2)), (1, Some(1))),
             ServiceKind::Scorer => ((2, Some(3)), (1, Some(1))),
             ServiceKind::Recorder => ((1, None), (0, Some(0))),

@@ -43,9 +43,16 @@ pub fn train(args: TrainArgs) -> Result<ExitCode> {
         out: args.out.clone(),
         resume: args.resume,
         device: device(&args.device)?,
+        devices: args.devices.iter().map(|d| device(d)).collect::<Result<_>>()?,
         progress: progress(),
     };
-    let history = dispatch_autodiff(job.device, job)??;
+    let history = if job.devices.len() > 1 {
+        let specs = job.devices.clone();
+        crate::backend::dispatch_autodiff_devices(&specs, job)??
+    } else {
+        let spec = job.devices.first().copied().unwrap_or(job.device);
+        dispatch_autodiff(spec, TrainJob { device: spec, ..job })??
+    };
     if let (Some(first), Some(last)) = (history.first(), history.last()) {
         println!(
             "trained to step {steps}: loss {:.4} → {:.4}; checkpoint in {}",
