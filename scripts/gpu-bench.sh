@@ -30,6 +30,10 @@ for what in "$@"; do
     train-run) # issue 6: a short real training run of the paper preset; samples and loss curve come back.
       step train-run 560 $B quickstart --preset paper --device cuda --config configs/paper-gpu-short.toml --data /tmp/synth --runs /tmp/runs
       mkdir -p "$OUT/train-run" && cp -r /tmp/runs/paper/loss.csv /tmp/runs/paper/loss.png /tmp/runs/paper/samples "$OUT/train-run/" ;;
+    # Short variants for a call with little device time left.
+    paper-quick) step burn-paper-quick 130 $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1,16 --clip-steps 20 --train-batch 0 --repeats 3 ;;
+    torch-quick) step torch-paper-quick 70 python3 bench/unet_torch.py model/presets/paper.json --flops "$FLOPS" --clip-steps 20 --train-batch 0 --repeats 5 ;;
+    tests-quick) step model-tests 40 $G/model-tests --test-threads 1 bf16_compute_on_cuda ;;
     native) step burn-paper-native-bf16 200 $B bench model --preset paper --device cuda --json --conv native --compute bf16 --batch 1,16 --clip-steps 20 --train-batch 0 --repeats 5 ;;
     f32) step burn-paper-gemm-f32 200 $B bench model --preset paper --device cuda --json --conv gemm --compute f32 --batch 1,16 --clip-steps 20 --train-batch 0 --repeats 5 ;;
     torch) step torch-paper 150 python3 bench/unet_torch.py model/presets/paper.json --flops "$FLOPS" ;;
