@@ -27,17 +27,62 @@ fn fixture() -> &'static Fixture {
             assert!(out.status.success(), "mmsim {args:?} failed:\n{}", String::from_utf8_lossy(&out.stderr));
         };
         let world = s.path("world");
-        run(&["synth", "--out", world.to_str().unwrap(), "--subjects", "6", "--minutes", "0.4", "--seed", "1"]);
+        run(&[
+            "synth",
+            "--out",
+            world.to_str().unwrap(),
+            "--subjects",
+            "6",
+            "--minutes",
+            "0.4",
+            "--seed",
+            "1",
+        ]);
         let data = s.path("clips.h5");
-        run(&["prepare", "--dir", world.to_str().unwrap(), "--out", data.to_str().unwrap(), "--size", "16", "--history", "2", "--horizon", "4"]);
+        run(&[
+            "prepare",
+            "--dir",
+            world.to_str().unwrap(),
+            "--out",
+            data.to_str().unwrap(),
+            "--size",
+            "16",
+            "--history",
+            "2",
+            "--horizon",
+            "4",
+        ]);
         let frames = s.path("frames");
-        run(&["train-frames", "--data", data.to_str().unwrap(), "--out", frames.to_str().unwrap(), "--preset", "tiny", "--steps", "30", "--batch-size", "8"]);
+        run(&[
+            "train-frames",
+            "--data",
+            data.to_str().unwrap(),
+            "--out",
+            frames.to_str().unwrap(),
+            "--preset",
+            "tiny",
+            "--steps",
+            "30",
+            "--batch-size",
+            "8",
+        ]);
         let cfg = s.write(
             "train.toml",
-            &format!("preset = \"tiny\"\nsteps = 12\nbatch_size = 4\nval_clips = 4\nframe_encoder = \"{}\"\n", frames.display()),
+            &format!(
+                "preset = \"tiny\"\nsteps = 12\nbatch_size = 4\nval_clips = 4\nframe_encoder = \"{}\"\n",
+                frames.display()
+            ),
         );
         let ckpt = s.path("ckpt");
-        run(&["train", "--config", cfg.to_str().unwrap(), "--data", data.to_str().unwrap(), "--out", ckpt.to_str().unwrap()]);
+        run(&[
+            "train",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--data",
+            data.to_str().unwrap(),
+            "--out",
+            ckpt.to_str().unwrap(),
+        ]);
         Fixture { _scratch: s, data, checkpoint: ckpt }
     })
 }
@@ -51,6 +96,8 @@ fn pipeline(f: &Fixture, rate: &str, restart: &str, extra: &str) -> String {
         .replace("steps = 20", "steps = 3")
         .replace("deadline_ms = 2000", "deadline_ms = 600")
         .replace("kind = \"encoder\"\n", &format!("kind = \"encoder\"\nrestart = \"{restart}\"\n"))
+        // LPIPS and FVD (CPU-heavy I3D) only in the test that is about them.
+        .replace("weights = \"default\"", "")
         + extra
 }
 
@@ -63,7 +110,8 @@ fn ingested(s: &Scratch) -> Vec<u64> {
 }
 
 fn scored_ids(scores: &Value) -> Vec<u64> {
-    let mut v: Vec<u64> = scores["clips"].as_array().unwrap().iter().map(|c| c["clip_id"].as_u64().unwrap()).collect();
+    let mut v: Vec<u64> =
+        scores["clips"].as_array().unwrap().iter().map(|c| c["clip_id"].as_u64().unwrap()).collect();
     v.sort_unstable();
     v
 }
@@ -103,7 +151,11 @@ fn a_killed_encoder_never_stalls_the_pipeline_and_the_masks_record_it() {
     let p = s.write("pipeline.toml", &pipeline(f, "4.0", "never", ""));
     let mut up = s.up(&p, &["--clips", "24"]);
     let state = s.wait_state(Duration::from_secs(120), |st| {
-        st["stats"].get("scorer").is_some_and(|sc| sc["inputs"].as_array().is_some_and(|i| i.iter().any(|t| t["topic"] == "video/predicted" && t["count"].as_u64() >= Some(4))))
+        st["stats"].get("scorer").is_some_and(|sc| {
+            sc["inputs"].as_array().is_some_and(|i| {
+                i.iter().any(|t| t["topic"] == "video/predicted" && t["count"].as_u64() >= Some(4))
+            })
+        })
     });
     signal(pid_of(&state, "encoder-emg").unwrap(), Signal::SIGKILL);
     let status = wait_child(&mut up, Duration::from_secs(180), || s.up_log());
@@ -116,9 +168,13 @@ fn a_killed_encoder_never_stalls_the_pipeline_and_the_masks_record_it() {
     ids.sort_unstable();
     assert_eq!(scored_ids(&sc), ids, "no clip is dropped by the pipeline");
     let clips = sc["clips"].as_array().unwrap();
-    let without: Vec<&Value> = clips.iter().filter(|c| !c["modalities"].as_str().unwrap().contains("emg")).collect();
+    let without: Vec<&Value> =
+        clips.iter().filter(|c| !c["modalities"].as_str().unwrap().contains("emg")).collect();
     assert!(!without.is_empty(), "clips after the kill are fused without EMG");
-    assert!(clips.iter().any(|c| c["modalities"] == "hand_pose+hand_force+body_pose+emg"), "clips before it had every modality");
+    assert!(
+        clips.iter().any(|c| c["modalities"] == "hand_pose+hand_force+body_pose+emg"),
+        "clips before it had every modality"
+    );
     for c in &without {
         assert_eq!(c["modalities"], "hand_pose+hand_force+body_pose", "only EMG is missing");
     }
@@ -131,7 +187,11 @@ fn a_live_swap_loses_no_clip() {
     let p = s.write("pipeline.toml", &pipeline(f, "4.0", "on-failure", ""));
     let mut up = s.up(&p, &["--clips", "24"]);
     s.wait_state(Duration::from_secs(120), |st| {
-        st["stats"].get("scorer").is_some_and(|sc| sc["inputs"].as_array().is_some_and(|i| i.iter().any(|t| t["topic"] == "video/predicted" && t["count"].as_u64() >= Some(3))))
+        st["stats"].get("scorer").is_some_and(|sc| {
+            sc["inputs"].as_array().is_some_and(|i| {
+                i.iter().any(|t| t["topic"] == "video/predicted" && t["count"].as_u64() >= Some(3))
+            })
+        })
     });
     let with = format!("checkpoint = \"{}\"", f.checkpoint.display());
     let out = s.cmd(&["swap", "encoder-hand_pose", "--with", &with]).output().unwrap();
@@ -149,7 +209,11 @@ fn a_live_swap_loses_no_clip() {
     ids.sort_unstable();
     assert_eq!(scored_ids(&sc), ids, "every clip is scored");
     for c in sc["clips"].as_array().unwrap() {
-        assert!(c["modalities"].as_str().unwrap().contains("hand_pose"), "make-before-break: clip {} lost hand pose", c["clip_id"]);
+        assert!(
+            c["modalities"].as_str().unwrap().contains("hand_pose"),
+            "make-before-break: clip {} lost hand pose",
+            c["clip_id"]
+        );
     }
 }
 
@@ -186,7 +250,14 @@ fn the_recording_reads_in_python_and_replays_bit_for_bit() {
     let summary = py_json(&[first.to_str().unwrap()]);
     let ch = &summary["channels"];
     // Six tensor messages (five clips and the end of stream) on every data topic.
-    for t in ["/sensor/hand_pose", "/sensor/emg", "/feature/emg", "/video/context", "/condition", "/video/predicted"] {
+    for t in [
+        "/sensor/hand_pose",
+        "/sensor/emg",
+        "/feature/emg",
+        "/video/context",
+        "/condition",
+        "/video/predicted",
+    ] {
         assert_eq!(ch[t]["count"], 6, "{t}: {ch}");
         assert_eq!(ch[t]["schema"], "mmsim.Tensor");
         assert_eq!(ch[t]["message_encoding"], "protobuf");
@@ -198,7 +269,18 @@ fn the_recording_reads_in_python_and_replays_bit_for_bit() {
     assert_eq!(summary["compression"], serde_json::json!(["zstd"]));
 
     let second = s.path("second.mcap");
-    let out = s.cmd(&["replay", first.to_str().unwrap(), "--pipeline", p.to_str().unwrap(), "--record", second.to_str().unwrap(), "--quiet"]).output().unwrap();
+    let out = s
+        .cmd(&[
+            "replay",
+            first.to_str().unwrap(),
+            "--pipeline",
+            p.to_str().unwrap(),
+            "--record",
+            second.to_str().unwrap(),
+            "--quiet",
+        ])
+        .output()
+        .unwrap();
     assert!(out.status.success(), "replay: {}", String::from_utf8_lossy(&out.stderr));
     let (a, b) = (predicted(&first), predicted(&second));
     assert_eq!(a.len(), 5);
@@ -209,11 +291,19 @@ fn the_recording_reads_in_python_and_replays_bit_for_bit() {
 fn after_a_sigkill_the_recording_is_recoverable_to_its_last_closed_chunk() {
     let f = fixture();
     let s = Scratch::new();
-    let p = s.write("pipeline.toml", &pipeline(f, "4.0", "on-failure", "").replace("enabled = false", "enabled = true\nrestart = \"never\""));
+    let p = s.write(
+        "pipeline.toml",
+        &pipeline(f, "4.0", "on-failure", "")
+            .replace("enabled = false", "enabled = true\nrestart = \"never\""),
+    );
     let file = s.path("killed.mcap");
     let mut up = s.up(&p, &["--clips", "40", "--record", file.to_str().unwrap()]);
     s.wait_state(Duration::from_secs(120), |st| {
-        st["stats"].get("recorder").is_some_and(|r| r["inputs"].as_array().is_some_and(|i| i.iter().any(|t| t["topic"] == "video/predicted" && t["count"].as_u64() >= Some(6))))
+        st["stats"].get("recorder").is_some_and(|r| {
+            r["inputs"].as_array().is_some_and(|i| {
+                i.iter().any(|t| t["topic"] == "video/predicted" && t["count"].as_u64() >= Some(6))
+            })
+        })
     });
     // At least one chunk closes a second after the first writes.
     std::thread::sleep(Duration::from_millis(1500));
@@ -241,16 +331,23 @@ fn the_robustness_study_stops_and_starts_encoders_of_one_running_pipeline() {
         .status()
         .unwrap();
     assert!(status.success(), "{}", s.up_log());
-    let rows: Vec<Value> = serde_json::from_str(&std::fs::read_to_string(out.join("robustness.json")).unwrap()).unwrap();
+    let rows: Vec<Value> =
+        serde_json::from_str(&std::fs::read_to_string(out.join("robustness.json")).unwrap()).unwrap();
     assert_eq!(rows.len(), 15, "all sensors, four removed, four alone, six pairs");
     let order = ["hand_pose", "hand_force", "body_pose", "emg"];
     for row in &rows {
-        let mut wanted: Vec<&str> = row["wanted"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
+        let mut wanted: Vec<&str> =
+            row["wanted"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
         wanted.sort_by_key(|m| order.iter().position(|o| o == m));
         let fused = row["fused"].as_array().unwrap();
         assert_eq!(fused.len(), 2, "{}: every clip of the pass is scored", row["condition"]);
         for f in fused {
-            assert_eq!(f.as_str().unwrap(), wanted.join("+"), "{}: fused exactly the running encoders", row["condition"]);
+            assert_eq!(
+                f.as_str().unwrap(),
+                wanted.join("+"),
+                "{}: fused exactly the running encoders",
+                row["condition"]
+            );
         }
     }
     // One process set served every pass: the run has a single scorer whose clips span all passes.
@@ -276,18 +373,42 @@ fn a_briefly_trained_model_beats_its_no_action_baseline_on_the_held_out_subject(
         ),
     );
     let ckpt = s.path("ckpt");
-    let out = s.cmd(&["train", "--config", cfg.to_str().unwrap(), "--data", f.data.to_str().unwrap(), "--out", ckpt.to_str().unwrap()]).output().unwrap();
+    let out = s
+        .cmd(&[
+            "train",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--data",
+            f.data.to_str().unwrap(),
+            "--out",
+            ckpt.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let fixture_with = Fixture { _scratch: Scratch::new(), data: f.data.clone(), checkpoint: ckpt };
     let eval = |name: &str, text: String| -> f64 {
         let p = s.write(&format!("{name}.toml"), &text);
         let report = s.path(name);
-        let out = s.cmd(&["eval", p.to_str().unwrap(), "--split", "test", "--report", report.to_str().unwrap(), "--quiet"]).output().unwrap();
+        let out = s
+            .cmd(&[
+                "eval",
+                p.to_str().unwrap(),
+                "--split",
+                "test",
+                "--report",
+                report.to_str().unwrap(),
+                "--quiet",
+            ])
+            .output()
+            .unwrap();
         assert!(out.status.success(), "{name}: {}", String::from_utf8_lossy(&out.stderr));
-        let sc: Value = serde_json::from_str(&std::fs::read_to_string(report.join("scores.json")).unwrap()).unwrap();
+        let sc: Value =
+            serde_json::from_str(&std::fs::read_to_string(report.join("scores.json")).unwrap()).unwrap();
         sc["summary"]["mse"]["mean"].as_f64().unwrap()
     };
-    let with_sensors = pipeline(&fixture_with, "\"fast\"", "on-failure", "").replace("steps = 3", "steps = 10");
+    let with_sensors =
+        pipeline(&fixture_with, "\"fast\"", "on-failure", "").replace("steps = 3", "steps = 10");
     // The same pipeline without encoders: fusion gets no features and fuses none.
     let mut without = with_sensors.replace("kind = \"encoder\"\n", "kind = \"encoder\"\nenabled = false\n");
     without = without.replace(
@@ -301,4 +422,43 @@ fn a_briefly_trained_model_beats_its_no_action_baseline_on_the_held_out_subject(
         mse_with < 0.9 * mse_without,
         "held-out MSE with sensors {mse_with:.5} is not 10 % below the no-action baseline's {mse_without:.5}"
     );
+}
+
+/// Issue 7: with the weights of `mmsim weights` installed, the scorer loads them and says why
+/// it cannot use them on these clips: the tiny fixture's 16x16 frames are below AlexNet's
+/// 31x31, and its 6-frame clips below I3D's 9 frames. (The metrics themselves are checked in
+/// `model/tests/perceptual.rs` and `services::perceptual`'s test on 32x32, 12-frame clips.)
+#[test]
+fn with_the_weights_installed_the_scorer_says_why_small_clips_get_no_lpips_or_fvd() {
+    let dir = std::env::var_os("MMSIM_WEIGHTS").map(PathBuf::from);
+    let installed = dir
+        .as_ref()
+        .is_some_and(|d| d.join("alexnet.safetensors").is_file() || d.join("alexnet.pth").is_file());
+    if !installed {
+        assert!(
+            std::env::var_os("MMSIM_REQUIRE_WEIGHTS").is_none(),
+            "MMSIM_WEIGHTS has no LPIPS weights; run `mmsim weights lpips`"
+        );
+        eprintln!("SKIPPED: set MMSIM_WEIGHTS to a directory filled by `mmsim weights i3d lpips`");
+        return;
+    }
+    let f = fixture();
+    let s = Scratch::new();
+    let p = s.write("pipeline.toml", &pipeline(f, "\"fast\"", "on-failure", ""));
+    let report = s.path("report");
+    let weights = dir.unwrap();
+    let mut up = s.up(
+        &p,
+        &["--clips", "3", "--report", report.to_str().unwrap(), "--weights", weights.to_str().unwrap()],
+    );
+    let status = wait_child(&mut up, Duration::from_secs(180), || s.up_log());
+    assert!(status.success(), "{}", s.up_log());
+    assert!(!s.up_log().contains("scorer@1"), "the scorer was restarted:\n{}", s.up_log());
+    let sc = scores(&s);
+    assert_eq!(scored_ids(&sc).len(), 3);
+    assert!(sc["clips"].as_array().unwrap().iter().all(|c| c.get("frame_lpips").is_none()));
+    let notes = sc["summary"]["notes"].to_string();
+    assert!(notes.contains("at least 31x31") && notes.contains("at least 9 frames"), "{notes}");
+    let md = std::fs::read_to_string(report.join("report.md")).unwrap();
+    assert!(md.contains("| LPIPS ↓ | not computed") && md.contains("at least 31x31"), "{md}");
 }

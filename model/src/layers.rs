@@ -371,7 +371,10 @@ mod tests {
             let y = conv.forward(x.clone());
             assert_eq!(conv.weight.val().dtype(), DType::F32, "master weights stay f32");
             assert_eq!(y.dtype(), DType::F32, "{mode:?}: the result is f32");
-            let rel = ((y - reference.clone()).square().sum() / reference.square().sum()).sqrt().into_scalar().elem::<f32>();
+            let rel = ((y - reference.clone()).square().sum() / reference.square().sum())
+                .sqrt()
+                .into_scalar()
+                .elem::<f32>();
             assert!(rel > 1e-5 && rel < 2e-2, "{mode:?}: relative error {rel} is not bf16 rounding");
         }
         let xt = Tensor::<B, 5>::random([1, 4, 8, 3, 3], Distribution::Normal(0.0, 1.0), device);
@@ -380,14 +383,18 @@ mod tests {
             let reference = conv.forward(xt.clone());
             let y = TemporalConv { compute: Compute::Bf16, ..conv }.forward(xt.clone());
             assert_eq!(y.dtype(), DType::F32, "{mode:?}: the temporal result is f32");
-            let rel = ((y - reference.clone()).square().sum() / reference.square().sum()).sqrt().into_scalar().elem::<f32>();
+            let rel = ((y - reference.clone()).square().sum() / reference.square().sum())
+                .sqrt()
+                .into_scalar()
+                .elem::<f32>();
             assert!(rel > 1e-5 && rel < 2e-2, "temporal {mode:?}: relative error {rel}");
         }
         let q = Tensor::<B, 3>::random([2, 10, 16], Distribution::Normal(0.0, 1.0), device);
         let a32 = attention(q.clone(), q.clone(), q.clone(), 2, Compute::F32);
         let a16 = attention(q.clone(), q.clone(), q, 2, Compute::Bf16);
         assert_eq!(a16.dtype(), DType::F32);
-        let rel = ((a16 - a32.clone()).square().sum() / a32.square().sum()).sqrt().into_scalar().elem::<f32>();
+        let rel =
+            ((a16 - a32.clone()).square().sum() / a32.square().sum()).sqrt().into_scalar().elem::<f32>();
         assert!(rel > 1e-5 && rel < 2e-2, "attention: relative error {rel}");
     }
 

@@ -109,7 +109,8 @@ where
                 .enumerate()
                 .map(|(i, trainer)| {
                     s.spawn(move || {
-                        let grads = GradientsParams::from_grads(loss(i, &trainer.model).backward(), &trainer.model);
+                        let grads =
+                            GradientsParams::from_grads(loss(i, &trainer.model).backward(), &trainer.model);
                         mean_over_replicas::<B>(i, grads)
                     })
                 })
@@ -122,7 +123,9 @@ where
     pub fn finish(self) -> Result<Vec<Trainer<B>>, CollectiveError> {
         std::thread::scope(|s| {
             let handles: Vec<_> = (0..self.replicas.len())
-                .map(|i| s.spawn(move || burn::collective::finish_collective::<B::InnerBackend>(PeerId::from(i))))
+                .map(|i| {
+                    s.spawn(move || burn::collective::finish_collective::<B::InnerBackend>(PeerId::from(i)))
+                })
                 .collect();
             handles.into_iter().try_for_each(|h| h.join().expect("a finishing thread panicked"))
         })?;
@@ -131,7 +134,10 @@ where
 }
 
 /// The all-reduce of replica `i`'s gradients: the mean over replicas.
-fn mean_over_replicas<B: AutodiffBackend>(i: usize, grads: GradientsParams) -> Result<GradientsParams, CollectiveError> {
+fn mean_over_replicas<B: AutodiffBackend>(
+    i: usize,
+    grads: GradientsParams,
+) -> Result<GradientsParams, CollectiveError> {
     grads.all_reduce::<B::InnerBackend>(PeerId::from(i), ReduceOperation::Mean)
 }
 
@@ -157,7 +163,10 @@ mod tests {
                 .iter()
                 .map(|m| Tensor::random([b, t, m.frame_dim()], Distribution::Normal(0.0, 1.0), device))
                 .collect(),
-            present: Tensor::from_bool(TensorData::new(vec![true; b * cfg.modalities.len()], [b, cfg.modalities.len()]), device),
+            present: Tensor::from_bool(
+                TensorData::new(vec![true; b * cfg.modalities.len()], [b, cfg.modalities.len()]),
+                device,
+            ),
         }
     }
 
@@ -173,7 +182,12 @@ mod tests {
     fn cat(a: &Batch<AB>, b: &Batch<AB>) -> Batch<AB> {
         Batch {
             frames: Tensor::cat(vec![a.frames.clone(), b.frames.clone()], 0),
-            signals: a.signals.iter().zip(&b.signals).map(|(x, y)| Tensor::cat(vec![x.clone(), y.clone()], 0)).collect(),
+            signals: a
+                .signals
+                .iter()
+                .zip(&b.signals)
+                .map(|(x, y)| Tensor::cat(vec![x.clone(), y.clone()], 0))
+                .collect(),
             present: Tensor::cat(vec![a.present.clone(), b.present.clone()], 0),
         }
     }
@@ -197,10 +211,9 @@ mod tests {
 
     impl ModuleVisitor<AB> for Compare<'_> {
         fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<AB, D>>) {
-            let (Some(x), Some(y)) = (
-                self.a.get::<TestBackend, D>(param.id),
-                self.b.get::<TestBackend, D>(param.id),
-            ) else {
+            let (Some(x), Some(y)) =
+                (self.a.get::<TestBackend, D>(param.id), self.b.get::<TestBackend, D>(param.id))
+            else {
                 return;
             };
             self.norm2 += x.clone().square().sum().into_scalar().elem::<f64>();
@@ -216,7 +229,8 @@ mod tests {
         // Dropout masks depend on the batch shape; the check is about the all-reduce.
         cfg.expert.dropout = 0.0;
         cfg.unet.dropout = 0.0;
-        let dp = DataParallel::<AB>::new(cfg.init(&device), OptimConfig::default(), 0, vec![device, device]).unwrap();
+        let dp = DataParallel::<AB>::new(cfg.init(&device), OptimConfig::default(), 0, vec![device, device])
+            .unwrap();
         let schedule = dp.replicas[0].schedule.clone();
         // Shard B holds shard A's clips in reverse order, so the experts' batch norm has the same
         // statistics on each shard as on the whole batch; their timesteps and noise differ.
@@ -244,7 +258,10 @@ mod tests {
             assert!(rel < 1e-4, "replica {i}: the averaged gradient is {rel} off the whole batch's");
         }
         // One shard's own gradient is not the whole batch's: the comparison can fail.
-        let own = GradientsParams::from_grads(model.loss_at(&a, &schedule, &mut Noise::new(5), &ts_a).total.backward(), model);
+        let own = GradientsParams::from_grads(
+            model.loss_at(&a, &schedule, &mut Noise::new(5), &ts_a).total.backward(),
+            model,
+        );
         let (rel, _) = Compare::relative(model, &single, &own);
         eprintln!("one shard alone: {rel:e}");
         assert!(rel > 1e-2, "one shard's gradient already equals the whole batch's ({rel})");

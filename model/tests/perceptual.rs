@@ -38,7 +38,10 @@ fn assert_close(ours: &[f64], golden: &[f64], rel: f64, what: &str) {
     assert_eq!(ours.len(), golden.len(), "{what}: lengths");
     let scale = golden.iter().fold(0.0f64, |m, v| m.max(v.abs()));
     for (i, (a, b)) in ours.iter().zip(golden).enumerate() {
-        assert!((a - b).abs() <= rel * scale, "{what}[{i}]: ours {a}, reference {b} (tolerance {rel} of {scale})");
+        assert!(
+            (a - b).abs() <= rel * scale,
+            "{what}[{i}]: ours {a}, reference {b} (tolerance {rel} of {scale})"
+        );
     }
 }
 
@@ -53,7 +56,11 @@ fn formula_lpips() -> Lpips<B> {
                 for cc in 0..c {
                     for y in 0..k {
                         for x in 0..k {
-                            let arg = 0.37 * oo as f64 + 0.91 * cc as f64 + 1.3 * y as f64 + 0.7 * x as f64 + i as f64;
+                            let arg = 0.37 * oo as f64
+                                + 0.91 * cc as f64
+                                + 1.3 * y as f64
+                                + 0.7 * x as f64
+                                + i as f64;
                             w.push(arg.sin() as f32 / fan_in.sqrt());
                         }
                     }
@@ -91,7 +98,9 @@ fn lpips_matches_the_lpips_package() {
         let shape: Vec<usize> = floats(&case["shape"]).iter().map(|&v| v as usize).collect();
         let (a, b) = image_pair(shape[0], shape[2], shape[3]);
         let layers = net.per_layer(a.clone(), b.clone());
-        for (k, (ours, theirs)) in layers.into_iter().zip(case["per_layer"].as_array().expect("layers")).enumerate() {
+        for (k, (ours, theirs)) in
+            layers.into_iter().zip(case["per_layer"].as_array().expect("layers")).enumerate()
+        {
             assert_close(&to_f64(ours), &floats(theirs), 1e-4, &format!("{shape:?} layer {k}"));
         }
         assert_close(&to_f64(net.distance(a, b)), &floats(&case["lpips"]), 1e-4, &format!("{shape:?} LPIPS"));
@@ -125,9 +134,9 @@ fn frechet_distance_matches_scipy() {
 /// repository: `scripts/test.sh` installs them and sets `MMSIM_REQUIRE_WEIGHTS`, which makes
 /// their absence a failure instead of a skip.
 fn i3d_weights() -> Option<PathBuf> {
-    let dir = std::env::var_os("MMSIM_WEIGHTS").map(PathBuf::from).or_else(|| {
-        std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".local/share/mmsim/weights"))
-    })?;
+    let dir = std::env::var_os("MMSIM_WEIGHTS")
+        .map(PathBuf::from)
+        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".local/share/mmsim/weights")))?;
     let file = dir.join("i3d-kinetics-400.safetensors");
     if file.is_file() {
         return Some(file);
@@ -181,7 +190,8 @@ fn missing_and_corrupt_weight_files_name_the_file_and_the_tensor() {
     assert!(err.contains("i3d-kinetics-400.safetensors"), "{err}");
 
     let truncated = dir.path().join("truncated.safetensors");
-    std::fs::write(&truncated, &std::fs::read(fixture("lpips_v0.1_alex.pth")).expect("read")[..100]).expect("write");
+    std::fs::write(&truncated, &std::fs::read(fixture("lpips_v0.1_alex.pth")).expect("read")[..100])
+        .expect("write");
     let err = I3d::<B>::load(&truncated, &device).err().expect("an error");
     assert!(matches!(err, CheckpointError::Corrupt { .. }), "{err}");
     assert!(err.to_string().contains("truncated.safetensors"), "{err}");
@@ -191,7 +201,13 @@ fn missing_and_corrupt_weight_files_name_the_file_and_the_tensor() {
         .err()
         .expect("an error");
     let text = err.to_string();
-    assert!(text.contains("lpips_v0.1_alex.pth") && text.contains("features.0.weight") && text.contains("[64, 3, 11, 11]"), "{text}");
-    let err = Lpips::<B>::load_heads(&fixture("lpips_golden.json"), &device).err().expect("an error").to_string();
+    assert!(
+        text.contains("lpips_v0.1_alex.pth")
+            && text.contains("features.0.weight")
+            && text.contains("[64, 3, 11, 11]"),
+        "{text}"
+    );
+    let err =
+        Lpips::<B>::load_heads(&fixture("lpips_golden.json"), &device).err().expect("an error").to_string();
     assert!(err.contains("lpips_golden.json"), "{err}");
 }

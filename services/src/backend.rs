@@ -96,8 +96,12 @@ pub fn fast_settings(spec: DeviceSpec) -> (model::layers::ConvMode, model::layer
 }
 
 /// [`dispatch_autodiff`] for several devices, which must all be CPUs or all be CUDA devices.
-pub fn dispatch_autodiff_devices<W: OnAutodiffDevices>(specs: &[DeviceSpec], work: W) -> anyhow::Result<W::Output> {
-    let cuda: Vec<usize> = specs.iter().filter_map(|s| if let DeviceSpec::Cuda(n) = s { Some(*n) } else { None }).collect();
+pub fn dispatch_autodiff_devices<W: OnAutodiffDevices>(
+    specs: &[DeviceSpec],
+    work: W,
+) -> anyhow::Result<W::Output> {
+    let cuda: Vec<usize> =
+        specs.iter().filter_map(|s| if let DeviceSpec::Cuda(n) = s { Some(*n) } else { None }).collect();
     match (cuda.len(), specs.len()) {
         (_, 0) => anyhow::bail!("no device given"),
         (0, n) => Ok(work.run::<Autodiff<Cpu>>(vec![Default::default(); n])),
@@ -107,10 +111,13 @@ pub fn dispatch_autodiff_devices<W: OnAutodiffDevices>(specs: &[DeviceSpec], wor
             seen.sort_unstable();
             seen.dedup();
             anyhow::ensure!(seen.len() == n, "the devices {specs:?} name one GPU twice");
-            Ok(work.run::<Autodiff<Gpu>>(cuda.into_iter().map(burn::backend::cuda::CudaDevice::new).collect()))
+            Ok(work
+                .run::<Autodiff<Gpu>>(cuda.into_iter().map(burn::backend::cuda::CudaDevice::new).collect()))
         }
         #[cfg(not(feature = "cuda"))]
         (c, n) if c == n => Err(NoCuda(specs[0]).into()),
-        _ => anyhow::bail!("the devices {specs:?} mix the CPU and CUDA; data parallelism needs devices of one backend"),
+        _ => anyhow::bail!(
+            "the devices {specs:?} mix the CPU and CUDA; data parallelism needs devices of one backend"
+        ),
     }
 }

@@ -73,6 +73,10 @@ pub struct UpArgs {
     /// Write a report (metric table, frame strips, drift plot) into this directory
     #[arg(long)]
     pub report: Option<PathBuf>,
+    /// The LPIPS and FVD networks' directory (`mmsim weights`), for the scorer (overrides its
+    /// `weights` in `pipeline.toml`)
+    #[arg(long, alias = "lpips-weights")]
+    pub weights: Option<PathBuf>,
     /// Do not print the live view
     #[arg(long)]
     pub quiet: bool,

@@ -8,7 +8,7 @@ use std::path::Path;
 use anyhow::Result;
 use burn::prelude::*;
 use model::metrics::Fvd;
-use model::perceptual::{I3d, Lpips, frechet_distance, i3d};
+use model::perceptual::{I3d, Lpips, frechet_distance, i3d, lpips};
 
 use crate::backend::Cpu;
 use crate::weights::{I3D_FILE, LPIPS_HEADS_FILE, alexnet_file};
@@ -29,7 +29,14 @@ pub struct Perceptual {
 impl Perceptual {
     /// Nothing computed, with the reason.
     pub fn off(reason: &str) -> Self {
-        Self { lpips: None, i3d: None, fake: Vec::new(), real: Vec::new(), frames: 0, notes: vec![reason.into()] }
+        Self {
+            lpips: None,
+            i3d: None,
+            fake: Vec::new(),
+            real: Vec::new(),
+            frames: 0,
+            notes: vec![reason.into()],
+        }
     }
 
     /// Loads what `dir` holds.
@@ -42,7 +49,10 @@ impl Perceptual {
             (Some(trunk), true) => me.lpips = Some(Lpips::load(&trunk, &heads, &device)?),
             (trunk, _) => {
                 let missing = match trunk {
-                    None => format!("no AlexNet trunk (`alexnet.pth` or `alexnet.safetensors`) in `{}`", dir.display()),
+                    None => format!(
+                        "no AlexNet trunk (`alexnet.pth` or `alexnet.safetensors`) in `{}`",
+                        dir.display()
+                    ),
                     Some(_) => format!("no `{}`", heads.display()),
                 };
                 me.notes.push(format!("LPIPS not computed: {missing}; run `mmsim weights lpips`"));
@@ -61,15 +71,38 @@ impl Perceptual {
     }
 
     /// LPIPS of each predicted frame against its true frame (u8 `[F, 3, H, W]`).
-    pub fn frame_lpips(&self, pred: &[u8], truth: &[u8], f: usize, h: usize, w: usize) -> Option<Vec<f64>> {
+    pub fn frame_lpips(
+        &mut self,
+        pred: &[u8],
+        truth: &[u8],
+        f: usize,
+        h: usize,
+        w: usize,
+    ) -> Option<Vec<f64>> {
         let net = self.lpips.as_ref()?;
+        if h < lpips::MIN_SIZE || w < lpips::MIN_SIZE {
+            self.notes.push(format!(
+                "LPIPS not computed: AlexNet needs frames of at least {0}x{0} pixels; these are {w}x{h}",
+                lpips::MIN_SIZE
+            ));
+            self.lpips = None;
+            return None;
+        }
         let unit = |p: &[u8]| images(p, [f, 3, h, w]).div_scalar(127.5).sub_scalar(1.0);
         let d = net.distance(unit(pred), unit(truth));
         Some(d.into_data().convert::<f64>().to_vec().expect("f64"))
     }
 
     /// Adds one clip to FVD: context then predicted frames against context then true frames.
-    pub fn add_clip(&mut self, context: Option<&[u8]>, pred: &[u8], truth: &[u8], f: usize, h: usize, w: usize) {
+    pub fn add_clip(
+        &mut self,
+        context: Option<&[u8]>,
+        pred: &[u8],
+        truth: &[u8],
+        f: usize,
+        h: usize,
+        w: usize,
+    ) {
         let Some(net) = &self.i3d else { return };
         let context = context.unwrap_or(&[]);
         let frames = context.len() / (3 * h * w) + f;
@@ -84,8 +117,11 @@ impl Perceptual {
             return;
         }
         self.frames = frames;
-        let video = |p: &[u8]| images(&[context, p].concat(), [frames, 3, h, w]).reshape([1, frames, 3, h, w]);
-        let features = |p: &[u8]| -> Vec<f64> { net.features(video(p)).into_data().convert::<f64>().to_vec().expect("f64") };
+        let video =
+            |p: &[u8]| images(&[context, p].concat(), [frames, 3, h, w]).reshape([1, frames, 3, h, w]);
+        let features = |p: &[u8]| -> Vec<f64> {
+            net.features(video(p)).into_data().convert::<f64>().to_vec().expect("f64")
+        };
         self.fake.extend(features(pred));
         self.real.extend(features(truth));
     }
@@ -95,6 +131,9 @@ impl Perceptual {
         self.i3d.as_ref()?;
         let clips = self.fake.len() / i3d::FEATURES;
         if clips < 2 {
+            if self.frames > 0 && self.frames < i3d::MIN_FRAMES {
+                return None; // already noted
+            }
             self.notes.push(format!("FVD not computed: {clips} clip(s); a covariance needs at least 2"));
             return None;
         }
@@ -118,4 +157,57 @@ impl Perceptual {
 fn images(p: &[u8], shape: [usize; 4]) -> Tensor<Cpu, 4> {
     let v: Vec<f32> = p.iter().map(|&x| x as f32).collect();
     Tensor::from_data(TensorData::new(v, shape), &Default::default())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The weights of `mmsim weights i3d lpips`, when `MMSIM_WEIGHTS` names them (required
+    /// with `MMSIM_REQUIRE_WEIGHTS`, as `scripts/test.sh` sets it).
+    fn weights() -> Option<std::path::PathBuf> {
+        let dir = std::env::var_os("MMSIM_WEIGHTS").map(std::path::PathBuf::from)?;
+        let complete = dir.join(I3D_FILE).is_file() && alexnet_file(&dir).is_some();
+        assert!(
+            complete || std::env::var_os("MMSIM_REQUIRE_WEIGHTS").is_none(),
+            "`{}` lacks the weights",
+            dir.display()
+        );
+        complete.then_some(dir)
+    }
+
+    fn frames(n: usize, s: usize, phase: f64) -> Vec<u8> {
+        (0..n * 3 * s * s)
+            .map(|i| {
+                (127.5 + 100.0 * ((i % (s * s)) as f64 * 0.05 + phase + (i / (s * s)) as f64).sin()) as u8
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_scorer_gets_lpips_per_frame_and_fvd_per_run_from_the_installed_weights() {
+        let Some(dir) = weights() else {
+            eprintln!("SKIPPED: set MMSIM_WEIGHTS to a directory filled by `mmsim weights i3d lpips`");
+            return;
+        };
+        let mut p = Perceptual::load(&dir).unwrap();
+        assert!(p.notes.is_empty(), "{:?}", p.notes);
+        let (f, s) = (8, 32);
+        for clip in 0..3 {
+            let truth = frames(f, s, clip as f64);
+            let pred = frames(f, s, clip as f64 + 0.3);
+            let lp = p.frame_lpips(&pred, &truth, f, s, s).expect("LPIPS");
+            assert_eq!(lp.len(), f);
+            assert!(lp.iter().all(|&d| d > 0.0 && d < 1.5), "{lp:?}");
+            assert!(p.frame_lpips(&truth, &truth, f, s, s).unwrap().iter().all(|d| d.abs() < 1e-6));
+            p.add_clip(Some(&frames(4, s, clip as f64 - 1.0)), &pred, &truth, f, s, s);
+        }
+        let fvd = p.fvd().expect("FVD");
+        assert_eq!((fvd.clips, fvd.frames), (3, 12));
+        assert!(fvd.fvd > 0.0 && fvd.fvd.is_finite(), "{fvd:?}");
+        assert!(p.notes.iter().any(|n| n.contains("below 400")), "{:?}", p.notes);
+        // Frames too small for AlexNet: a note, not a crash.
+        assert!(p.frame_lpips(&frames(1, 16, 0.0), &frames(1, 16, 1.0), 1, 16, 16).is_none());
+        assert!(p.notes.iter().any(|n| n.contains("at least 31x31")), "{:?}", p.notes);
+    }
 }

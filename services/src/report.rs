@@ -153,7 +153,10 @@ pub fn write_report(dir: &Path, file: &ScoresFile, pipeline: &Pipeline) -> std::
     }
     out.push_str("\n![temporal drift](drift.png)\n\nStrips (context | predicted | truth): `strips/`.\n");
     std::fs::write(dir.join("report.md"), out)?;
-    std::fs::write(dir.join("scores.json"), serde_json::to_string_pretty(file).map_err(std::io::Error::other)?)?;
+    std::fs::write(
+        dir.join("scores.json"),
+        serde_json::to_string_pretty(file).map_err(std::io::Error::other)?,
+    )?;
     let series = |name: &'static str, v: &[Estimate]| Series {
         label: name,
         points: v.iter().enumerate().map(|(k, e)| ((k + 1) as f64, e.mean)).collect(),

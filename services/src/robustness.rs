@@ -38,7 +38,11 @@ pub struct Condition {
 pub fn conditions() -> Vec<Condition> {
     use Modality::{BodyPose as BP, Emg as EMG, HandForce as HF, HandPose as HP};
     let all = vec![HP, HF, BP, EMG];
-    let c = |name: &str, m: Vec<Modality>, paper: Option<[f64; 4]>| Condition { name: name.into(), modalities: m, paper };
+    let c = |name: &str, m: Vec<Modality>, paper: Option<[f64; 4]>| Condition {
+        name: name.into(),
+        modalities: m,
+        paper,
+    };
     let without = |x: Modality| all.iter().copied().filter(|m| *m != x).collect::<Vec<_>>();
     vec![
         c("All sensory used", all.clone(), Some([0.110, 16.0, 0.276, 203.5])),
@@ -85,7 +89,11 @@ fn wait_for(run: &RunDir, timeout: Duration, what: &str, pred: impl Fn(&RunState
 /// Runs the robustness study on `pipeline` (which must stream a split through encoders).
 pub fn run(mut pipeline: Pipeline, clips_per_pass: usize, out: &Path, quiet: bool) -> Result<PathBuf> {
     let conds = conditions();
-    let ingest = pipeline.services.iter_mut().find(|s| s.kind == ServiceKind::Ingest).context("the pipeline has no ingest service")?;
+    let ingest = pipeline
+        .services
+        .iter_mut()
+        .find(|s| s.kind == ServiceKind::Ingest)
+        .context("the pipeline has no ingest service")?;
     ingest.passes = conds.len() as u32;
     pipeline.run.clips = Some(clips_per_pass as u64);
     let encoders: BTreeMap<Modality, String> = pipeline
@@ -129,20 +137,33 @@ pub fn run(mut pipeline: Pipeline, clips_per_pass: usize, out: &Path, quiet: boo
     write_tables(out, &conds, &scores, clips_per_pass)
 }
 
-fn drive(run: &RunDir, conds: &[Condition], encoders: &BTreeMap<Modality, String>, per_pass: usize) -> Result<()> {
+fn drive(
+    run: &RunDir,
+    conds: &[Condition],
+    encoders: &BTreeMap<Modality, String>,
+    per_pass: usize,
+) -> Result<()> {
     let plan = run.plan()?;
     let node = NodeBuilder::new()
         .name(&NodeName::new("robustness").expect("valid"))
         .config(&run.iceoryx_config()?)
         .create::<Ipc>()
         .map_err(|e| anyhow::anyhow!("cannot join the run: {e:?}"))?;
-    let metrics = TensorSubscriber::<u8>::open(&node, plan.get(topic::METRICS).context("the pipeline has no `metrics` topic")?, None)?;
-    wait_for(run, Duration::from_secs(300), "every service to start", |s| s.services.iter().all(|x| x.state != ServiceState::Exited || x.pid.is_some()))?;
+    let metrics = TensorSubscriber::<u8>::open(
+        &node,
+        plan.get(topic::METRICS).context("the pipeline has no `metrics` topic")?,
+        None,
+    )?;
+    wait_for(run, Duration::from_secs(300), "every service to start", |s| {
+        s.services.iter().all(|x| x.state != ServiceState::Exited || x.pid.is_some())
+    })?;
     for (pass, cond) in conds.iter().enumerate() {
         tracing::info!(pass, condition = %cond.name, "arranging encoders");
         for (m, name) in encoders {
             let want = cond.modalities.contains(m);
-            let running = state(run).and_then(|s| s.services.iter().find(|x| x.name == *name).map(|x| x.pid.is_some())).unwrap_or(false);
+            let running = state(run)
+                .and_then(|s| s.services.iter().find(|x| x.name == *name).map(|x| x.pid.is_some()))
+                .unwrap_or(false);
             if want && !running {
                 let r = request(run, &Request::Start { service: name.clone() }, Duration::from_secs(10))?;
                 if !r.ok {
@@ -216,7 +237,16 @@ fn write_tables(out: &Path, conds: &[Condition], scores: &ScoresFile, per_pass: 
             (s.mse.to_string(), s.psnr.to_string(), s.ssim.to_string())
         };
         let p = |i: usize| cond.paper.map_or("—".to_string(), |v| format!("{}", v[i]));
-        let _ = writeln!(md, "| {} | {fused} | {} | {mse} | {psnr} | {ssim} | {} | {} | {} | {} |", cond.name, clips.len(), p(0), p(1), p(2), p(3));
+        let _ = writeln!(
+            md,
+            "| {} | {fused} | {} | {mse} | {psnr} | {ssim} | {} | {} | {} | {} |",
+            cond.name,
+            clips.len(),
+            p(0),
+            p(1),
+            p(2),
+            p(3)
+        );
     }
     let path = out.join("robustness.md");
     std::fs::write(&path, md)?;

@@ -85,10 +85,17 @@ pub struct RunState {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(tag = "cmd", rename_all = "kebab-case")]
 pub enum Request {
-    Swap { service: String, with: String },
-    Stop { service: String },
+    Swap {
+        service: String,
+        with: String,
+    },
+    Stop {
+        service: String,
+    },
     /// Start a stopped (or ended) service again.
-    Start { service: String },
+    Start {
+        service: String,
+    },
 }
 
 /// The answer to a [`Request`].
@@ -459,7 +466,10 @@ impl Supervisor {
         self.cleanup_dead_nodes();
         self.slots[idx].generation += 1;
         self.start(idx)?;
-        Ok(Reply { ok: true, message: format!("`{service}` started as `{}`", self.slots[idx].status.instance) })
+        Ok(Reply {
+            ok: true,
+            message: format!("`{service}` started as `{}`", self.slots[idx].status.instance),
+        })
     }
 
     fn begin_swap(&mut self, service: &str, with: &str, client: UnixStream) -> Result<(), Reply> {

@@ -21,8 +21,8 @@ use burn::record::{FullPrecisionSettings, NamedMpkFileRecorder, Recorder};
 use burn::tensor::backend::AutodiffBackend;
 use burn_store::ModuleSnapshot;
 use model::checkpoint::{self, Part};
-use model::diffusion::{Noise, SamplerConfig};
 use model::config::SimulatorConfig;
+use model::diffusion::{Noise, SamplerConfig};
 use model::frame_encoder::FrameEncoder;
 use model::parallel::DataParallel;
 use model::simulator::Simulator;
@@ -203,7 +203,12 @@ impl<B: AutodiffBackend> std::ops::DerefMut for Engine<B> {
 
 impl<B: AutodiffBackend> Engine<B> {
     /// One step on `clips`; with several devices each takes an equal share.
-    fn train_step(&mut self, clips: &[Clip], present: &[Vec<bool>], device: &B::Device) -> Result<StepLosses> {
+    fn train_step(
+        &mut self,
+        clips: &[Clip],
+        present: &[Vec<bool>],
+        device: &B::Device,
+    ) -> Result<StepLosses> {
         match self {
             Engine::One(t) => {
                 let b = batch::<B>(clips, &t.model.config, present, device);
@@ -213,7 +218,9 @@ impl<B: AutodiffBackend> Engine<B> {
                 let k = clips.len() / p.replicas.len();
                 let cfg = p.replicas[0].model.config.clone();
                 let per = p
-                    .step(|i, d| batch::<B>(&clips[i * k..(i + 1) * k], &cfg, &present[i * k..(i + 1) * k], d))
+                    .step(|i, d| {
+                        batch::<B>(&clips[i * k..(i + 1) * k], &cfg, &present[i * k..(i + 1) * k], d)
+                    })
                     .map_err(|e| anyhow::anyhow!("the gradient all-reduce failed: {e:?}"))?;
                 let n = per.len() as f32;
                 let mean = |f: fn(&StepLosses) -> f32| per.iter().map(f).sum::<f32>() / n;
@@ -261,9 +268,15 @@ fn train<B: AutodiffBackend>(job: TrainJob, devices: Vec<B::Device>) -> Result<V
             bail!("batch_size {} does not split evenly over {} devices", job.file.batch_size, devices.len());
         }
         if resuming {
-            bail!("resuming a run on several devices is not implemented yet (the replicas' optimizer state is not restored); resume on one device, or start a new `--out`");
+            bail!(
+                "resuming a run on several devices is not implemented yet (the replicas' optimizer state is not restored); resume on one device, or start a new `--out`"
+            );
         }
-        tracing::info!(devices = devices.len(), per_device = job.file.batch_size / devices.len(), "data parallel");
+        tracing::info!(
+            devices = devices.len(),
+            per_device = job.file.batch_size / devices.len(),
+            "data parallel"
+        );
         let p = DataParallel::new(sim, job.file.optim.clone(), job.file.seed, devices)
             .map_err(|e| anyhow::anyhow!("cannot set up the devices' collective: {e:?}"))?;
         Engine::Many(p)
@@ -376,7 +389,11 @@ fn write_sample<B: AutodiffBackend>(
     let b = batch::<B::InnerBackend>(&[data.read_normalized(clip)?], cfg, &present, device);
     let context = b.frames.clone().slice(s![.., 0..h, .., .., ..]);
     let features: Vec<_> = b.signals.iter().enumerate().map(|(i, x)| sim.encode(i, x.clone()).0).collect();
-    let cond = sim.condition(Tensor::stack::<4>(features, 2), b.present.clone(), sim.frame_features(context.clone()));
+    let cond = sim.condition(
+        Tensor::stack::<4>(features, 2),
+        b.present.clone(),
+        sim.frame_features(context.clone()),
+    );
     let sampler = SamplerConfig { kind: SamplerKind::DpmSolver2M, steps: 20, eta: 0.0 };
     let pred = sim.sample(context.clone(), cond.tokens, &trainer.schedule, sampler, &mut Noise::new(7));
     let pixels = |x: Tensor<B::InnerBackend, 5>| -> Result<Vec<u8>> {

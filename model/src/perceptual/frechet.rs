@@ -40,7 +40,10 @@ pub fn symmetric_eigen(a: &[f64], n: usize) -> (Vec<f64>, Vec<f64>) {
     (0..n).for_each(|i| v[i * n + i] = 1.0);
     let scale: f64 = a.iter().map(|x| x * x).sum::<f64>().sqrt().max(f64::MIN_POSITIVE);
     for _sweep in 0..100 {
-        let off: f64 = (0..n).flat_map(|i| (0..n).filter(move |&j| j != i).map(move |j| (i, j))).map(|(i, j)| a[i * n + j].powi(2)).sum();
+        let off: f64 = (0..n)
+            .flat_map(|i| (0..n).filter(move |&j| j != i).map(move |j| (i, j)))
+            .map(|(i, j)| a[i * n + j].powi(2))
+            .sum();
         if off.sqrt() <= 1e-15 * scale {
             break;
         }
@@ -105,7 +108,10 @@ fn matmul(a: &[f64], b: &[f64], n: usize) -> Vec<f64> {
 /// If either set has fewer than two rows (no covariance).
 pub fn frechet_distance(a: &[f64], b: &[f64], d: usize) -> f64 {
     let (na, nb) = (a.len() / d, b.len() / d);
-    assert!(na >= 2 && nb >= 2, "the Fréchet distance needs at least two feature rows per set, got {na} and {nb}");
+    assert!(
+        na >= 2 && nb >= 2,
+        "the Fréchet distance needs at least two feature rows per set, got {na} and {nb}"
+    );
     let (ma, sa) = moments(a, na, d);
     let (mb, sb) = moments(b, nb, d);
     // A = Σ₁^½ = Q g(Λ) Qᵀ.
@@ -137,7 +143,9 @@ mod tests {
     #[test]
     fn eigen_decomposition_reconstructs_the_matrix() {
         let n = 5;
-        let a: Vec<f64> = (0..n * n).map(|k| ((k / n + 1) * (k % n + 1)) as f64 + if k / n == k % n { 3.0 } else { 0.0 }).collect();
+        let a: Vec<f64> = (0..n * n)
+            .map(|k| ((k / n + 1) * (k % n + 1)) as f64 + if k / n == k % n { 3.0 } else { 0.0 })
+            .collect();
         let a: Vec<f64> = (0..n * n).map(|k| 0.5 * (a[k] + a[(k % n) * n + k / n])).collect();
         let (l, v) = symmetric_eigen(&a, n);
         for i in 0..n {
@@ -153,7 +161,8 @@ mod tests {
         let d = 6;
         let x: Vec<f64> = (0..40 * d).map(|k| ((k * 7919) % 97) as f64 / 97.0 - 0.5).collect();
         assert!(frechet_distance(&x, &x, d).abs() < 1e-9);
-        let shifted: Vec<f64> = x.iter().enumerate().map(|(k, v)| v + if k % d == 2 { 3.0 } else { 0.0 }).collect();
+        let shifted: Vec<f64> =
+            x.iter().enumerate().map(|(k, v)| v + if k % d == 2 { 3.0 } else { 0.0 }).collect();
         assert!((frechet_distance(&x, &shifted, d) - 9.0).abs() < 1e-9);
     }
 }

@@ -62,11 +62,14 @@ impl<B: Backend> Unit<B> {
         device: &B::Device,
     ) -> Result<Self, CheckpointError> {
         let [kt, kh, kw] = kernel;
-        let weight: Tensor<B, 5> =
-            w.tensor(&format!("params/{path}/Conv_0/kernel"), [kt, kh, kw, c_in, c_out], device)?.permute([4, 3, 0, 1, 2]);
+        let weight: Tensor<B, 5> = w
+            .tensor(&format!("params/{path}/Conv_0/kernel"), [kt, kh, kw, c_in, c_out], device)?
+            .permute([4, 3, 0, 1, 2]);
         let beta = w.tensor::<B, 1>(&format!("params/{path}/BatchNorm_0/bias"), [c_out], device)?;
-        let mean = w.tensor::<B, 5>(&format!("batch_stats/{path}/BatchNorm_0/mean"), [1, 1, 1, 1, c_out], device)?;
-        let var = w.tensor::<B, 5>(&format!("batch_stats/{path}/BatchNorm_0/var"), [1, 1, 1, 1, c_out], device)?;
+        let mean =
+            w.tensor::<B, 5>(&format!("batch_stats/{path}/BatchNorm_0/mean"), [1, 1, 1, 1, c_out], device)?;
+        let var =
+            w.tensor::<B, 5>(&format!("batch_stats/{path}/BatchNorm_0/var"), [1, 1, 1, 1, c_out], device)?;
         // y = (conv(x) − μ) / √(σ² + ε) + β, folded: W' = W / √(σ² + ε), b' = β − μ / √(σ² + ε).
         let inv = (var.reshape([c_out]) + BN_EPS).sqrt().recip();
         let weight = weight * inv.clone().reshape([c_out, 1, 1, 1, 1]);
@@ -99,7 +102,8 @@ fn max_pool_same<B: Backend>(x: Tensor<B, 5>, k: [usize; 3], s: [usize; 3]) -> T
     let y = max_pool2d(x.reshape([n, c * t, h, w]), [k[1], k[2]], [s[1], s[2]], [0, 0], [1, 1], false);
     let [_, _, ho, wo] = y.dims();
     let y = y.reshape([n, c, t, ho * wo]);
-    let y = if k[0] == 1 && s[0] == 1 { y } else { max_pool2d(y, [k[0], 1], [s[0], 1], [0, 0], [1, 1], false) };
+    let y =
+        if k[0] == 1 && s[0] == 1 { y } else { max_pool2d(y, [k[0], 1], [s[0], 1], [0, 0], [1, 1], false) };
     let to = y.dims()[2];
     y.reshape([n, c, to, ho, wo])
 }
@@ -114,7 +118,13 @@ struct Inception<B: Backend> {
 }
 
 impl<B: Backend> Inception<B> {
-    fn load(w: &mut WeightFile, name: &str, c_in: usize, c: [usize; 6], device: &B::Device) -> Result<Self, CheckpointError> {
+    fn load(
+        w: &mut WeightFile,
+        name: &str,
+        c_in: usize,
+        c: [usize; 6],
+        device: &B::Device,
+    ) -> Result<Self, CheckpointError> {
         let u = |w: &mut WeightFile, branch: &str, ci: usize, co: usize, k: usize| {
             Unit::load(w, &format!("{name}/{branch}"), ci, co, [k; 3], [1; 3], device)
         };
@@ -192,7 +202,10 @@ impl<B: Backend> I3d<B> {
     pub fn forward(&self, x: Tensor<B, 5>) -> Tensor<B, 2> {
         let [n, _, t, h, w] = x.dims();
         assert!(t >= MIN_FRAMES, "I3D needs at least {MIN_FRAMES} frames, got {t}");
-        assert!((193..=SIZE).contains(&h) && (193..=SIZE).contains(&w), "I3D needs frames of 193 to 224 pixels, got {h}x{w}");
+        assert!(
+            (193..=SIZE).contains(&h) && (193..=SIZE).contains(&w),
+            "I3D needs frames of 193 to 224 pixels, got {h}x{w}"
+        );
         let x = self.stem[0].forward(x);
         let x = max_pool_same(x, [1, 3, 3], [1, 2, 2]);
         let x = self.stem[2].forward(self.stem[1].forward(x));
@@ -225,7 +238,8 @@ impl<B: Backend> I3d<B> {
         let rw = super::resize::tf_bilinear_matrix::<B>(w, SIZE, &device).transpose();
         let frames = video.reshape([n * t * c, h, w]);
         let resized = rh.unsqueeze::<3>().matmul(frames).matmul(rw.unsqueeze::<3>());
-        let x = resized.mul_scalar(2.0 / 255.0).sub_scalar(1.0).reshape([n, t, c, SIZE, SIZE]).swap_dims(1, 2);
+        let x =
+            resized.mul_scalar(2.0 / 255.0).sub_scalar(1.0).reshape([n, t, c, SIZE, SIZE]).swap_dims(1, 2);
         self.forward(x)
     }
 }

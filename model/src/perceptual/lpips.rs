@@ -17,8 +17,17 @@ use super::weights::WeightFile;
 use crate::checkpoint::CheckpointError;
 
 /// AlexNet's convolutions: (index in `features`, in, out, kernel, stride, padding).
-pub const TRUNK: [(usize, usize, usize, usize, usize, usize); 5] =
-    [(0, 3, 64, 11, 4, 2), (3, 64, 192, 5, 1, 2), (6, 192, 384, 3, 1, 1), (8, 384, 256, 3, 1, 1), (10, 256, 256, 3, 1, 1)];
+pub const TRUNK: [(usize, usize, usize, usize, usize, usize); 5] = [
+    (0, 3, 64, 11, 4, 2),
+    (3, 64, 192, 5, 1, 2),
+    (6, 192, 384, 3, 1, 1),
+    (8, 384, 256, 3, 1, 1),
+    (10, 256, 256, 3, 1, 1),
+];
+
+/// The smallest frame side AlexNet's five stages accept (two 3x3 stride-2 pools after the
+/// stride-4 first convolution).
+pub const MIN_SIZE: usize = 31;
 
 /// The scaling layer's per-channel shift and scale.
 const SHIFT: [f32; 3] = [-0.030, -0.088, -0.188];
@@ -50,7 +59,8 @@ impl<B: Backend> Lpips<B> {
             .iter()
             .enumerate()
             .map(|(k, &(_, _, c, ..))| {
-                h.tensor::<B, 4>(&format!("lin{k}.model.1.weight"), [1, c, 1, 1], device).map(|w| w.reshape([c]))
+                h.tensor::<B, 4>(&format!("lin{k}.model.1.weight"), [1, c, 1, 1], device)
+                    .map(|w| w.reshape([c]))
             })
             .collect()
     }
@@ -64,6 +74,11 @@ impl<B: Backend> Lpips<B> {
 
     /// relu1..relu5 of AlexNet on scaled images.
     fn features(&self, x: Tensor<B, 4>) -> Vec<Tensor<B, 4>> {
+        let [_, _, h, w] = x.dims();
+        assert!(
+            h >= MIN_SIZE && w >= MIN_SIZE,
+            "LPIPS needs images of at least {MIN_SIZE}x{MIN_SIZE} pixels, got {w}x{h}"
+        );
         let device = x.device();
         let shift = Tensor::<B, 1>::from_floats(SHIFT, &device).reshape([1, 3, 1, 1]);
         let scale = Tensor::<B, 1>::from_floats(SCALE, &device).reshape([1, 3, 1, 1]);
@@ -73,7 +88,8 @@ impl<B: Backend> Lpips<B> {
             if k == 1 || k == 2 {
                 x = max_pool2d(x, [3, 3], [2, 2], [0, 0], [1, 1], false);
             }
-            let y = conv2d(x, w.clone(), Some(b.clone()), ConvOptions::new([*stride; 2], [*pad; 2], [1, 1], 1));
+            let y =
+                conv2d(x, w.clone(), Some(b.clone()), ConvOptions::new([*stride; 2], [*pad; 2], [1, 1], 1));
             x = burn::tensor::activation::relu(y);
             out.push(x.clone());
         }

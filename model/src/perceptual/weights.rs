@@ -69,9 +69,14 @@ fn read_safetensors(file: &Path) -> Result<HashMap<String, (Vec<usize>, Vec<f32>
     let mut out = HashMap::new();
     for (name, view) in st.tensors() {
         if view.dtype() != safetensors::Dtype::F32 {
-            return Err(CheckpointError::DType { file: file.into(), tensor: name, found: format!("{:?}", view.dtype()) });
+            return Err(CheckpointError::DType {
+                file: file.into(),
+                tensor: name,
+                found: format!("{:?}", view.dtype()),
+            });
         }
-        let data = view.data().chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes"))).collect();
+        let data =
+            view.data().chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes"))).collect();
         out.insert(name, (view.shape().to_vec(), data));
     }
     Ok(out)
@@ -82,14 +87,15 @@ fn read_pytorch(file: &Path) -> Result<HashMap<String, (Vec<usize>, Vec<f32>)>, 
         .map_err(|e| CheckpointError::Corrupt { file: file.into(), cause: e.to_string() })?;
     let mut out = HashMap::new();
     for (name, snap) in reader.into_tensors() {
-        let data = snap
-            .to_data()
-            .map_err(|e| CheckpointError::Corrupt { file: file.into(), cause: format!("tensor `{name}`: {e:?}") })?;
+        let data = snap.to_data().map_err(|e| CheckpointError::Corrupt {
+            file: file.into(),
+            cause: format!("tensor `{name}`: {e:?}"),
+        })?;
         let shape = data.shape.to_vec();
-        let values = data
-            .convert::<f32>()
-            .to_vec::<f32>()
-            .map_err(|e| CheckpointError::Corrupt { file: file.into(), cause: format!("tensor `{name}`: {e:?}") })?;
+        let values = data.convert::<f32>().to_vec::<f32>().map_err(|e| CheckpointError::Corrupt {
+            file: file.into(),
+            cause: format!("tensor `{name}`: {e:?}"),
+        })?;
         out.insert(name, (shape, values));
     }
     Ok(out)

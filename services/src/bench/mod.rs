@@ -16,7 +16,9 @@ pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
     let gpu = device != DeviceSpec::Cpu;
     let (conv, compute) = fast_settings(device);
     fn parse<T: serde::de::DeserializeOwned>(s: &Option<String>, what: &str) -> Result<Option<T>> {
-        s.as_ref().map(|v| serde_json::from_str(&format!("\"{v}\"")).map_err(|_| anyhow!("{what}"))).transpose()
+        s.as_ref()
+            .map(|v| serde_json::from_str(&format!("\"{v}\"")).map_err(|_| anyhow!("{what}")))
+            .transpose()
     }
     let conv = parse(&args.conv, "`--conv` takes native or gemm")?.unwrap_or(conv);
     let compute = parse(&args.compute, "`--compute` takes f32 or bf16")?.unwrap_or(compute);
@@ -38,7 +40,10 @@ pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
         println!("|---|---|---|---|---|---|---|---|");
         for r in &rows {
             let tf = r.tflops.map_or("-".into(), |t| format!("{t:.3}"));
-            println!("| {} | {} | {:?} | {:?} | {} | {} | {:.2} | {tf} |", r.preset, r.device, r.conv, r.compute, r.what, r.batch, r.ms);
+            println!(
+                "| {} | {} | {:?} | {:?} | {} | {} | {:.2} | {tf} |",
+                r.preset, r.device, r.conv, r.compute, r.what, r.batch, r.ms
+            );
         }
     }
     Ok(ExitCode::SUCCESS)

@@ -75,7 +75,10 @@ fn random_batch<B: Backend>(cfg: &SimulatorConfig, b: usize, device: &B::Device)
     Batch {
         frames: noise.normal::<B, 5>([b, t, 3, s, s], device).clamp(-1.0, 1.0),
         signals: cfg.modalities.iter().map(|m| noise.normal::<B, 3>([b, t, m.frame_dim()], device)).collect(),
-        present: Tensor::from_bool(TensorData::new(vec![true; b * cfg.modalities.len()], [b, cfg.modalities.len()]), device),
+        present: Tensor::from_bool(
+            TensorData::new(vec![true; b * cfg.modalities.len()], [b, cfg.modalities.len()]),
+            device,
+        ),
     }
 }
 
@@ -118,7 +121,8 @@ impl OnAutodiff for ModelBench {
             let ms = time::<Inner<AB>>(&device, self.repeats.min(5), || {
                 let h = cfg.history;
                 let z = sim.frame_features(batch.frames.clone().slice(s![.., 0..h, .., .., ..]));
-                let feats: Vec<_> = batch.signals.iter().enumerate().map(|(i, x)| sim.encode(i, x.clone()).0).collect();
+                let feats: Vec<_> =
+                    batch.signals.iter().enumerate().map(|(i, x)| sim.encode(i, x.clone()).0).collect();
                 let cond = sim.condition(Tensor::stack::<4>(feats, 2), batch.present.clone(), z);
                 let context = batch.frames.clone().slice(s![.., 0..h, .., .., ..]);
                 let _ = sim.sample(context, cond.tokens, &schedule, sampler, &mut Noise::new(3));
@@ -136,7 +140,12 @@ impl OnAutodiff for ModelBench {
             });
             // Forward, and backward at twice its cost.
             rows.push(row("train step", self.train_batch, ms, Some(3 * cfg.unet.flops(self.train_batch))));
-            tracing::info!(batch = self.train_batch, ms, params = trainer.model.num_params(), "training step");
+            tracing::info!(
+                batch = self.train_batch,
+                ms,
+                params = trainer.model.num_params(),
+                "training step"
+            );
         }
         Ok(rows)
     }

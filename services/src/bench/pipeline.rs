@@ -31,7 +31,11 @@ pub struct Row {
 }
 
 pub fn run(args: BenchPipelineArgs) -> Result<ExitCode> {
-    let presets = if args.preset.is_empty() { vec!["tiny".to_string(), "small".to_string()] } else { args.preset.clone() };
+    let presets = if args.preset.is_empty() {
+        vec!["tiny".to_string(), "small".to_string()]
+    } else {
+        args.preset.clone()
+    };
     let work = tempfile::Builder::new().prefix("mmsim-bench-pipeline-").tempdir()?;
     let world = work.path().join("world");
     step(&["synth", "--out", &s(&world), "--subjects", "3", "--minutes", "0.5", "--seed", "7"])?;
@@ -42,7 +46,19 @@ pub fn run(args: BenchPipelineArgs) -> Result<ExitCode> {
         let data = dir.join("clips.h5");
         let size = cfg.image_size.to_string();
         let (history, horizon) = (cfg.history.to_string(), cfg.horizon.to_string());
-        step(&["prepare", "--dir", &s(&world), "--out", &s(&data), "--size", &size, "--history", &history, "--horizon", &horizon])?;
+        step(&[
+            "prepare",
+            "--dir",
+            &s(&world),
+            "--out",
+            &s(&data),
+            "--size",
+            &size,
+            "--history",
+            &history,
+            "--horizon",
+            &horizon,
+        ])?;
         let ckpt = dir.join("checkpoint");
         cfg.init::<Cpu>(&Default::default()).save(&ckpt)?;
         let base = load_pipeline(&args.pipeline, &data, &ckpt, args.steps)?;
@@ -61,7 +77,13 @@ pub fn run(args: BenchPipelineArgs) -> Result<ExitCode> {
         let mut stages: Vec<String> = clips[0].stages_ms.keys().cloned().collect();
         stages.sort_by_key(|s| ["ingest", "encoder", "fusion", "sampler"].iter().position(|x| x == s));
         let mut push = |stage: &str, v: Vec<f64>| {
-            rows.push(Row { preset: preset.clone(), stage: stage.into(), p50_ms: quantile(&v, 0.5), p99_ms: quantile(&v, 0.99), clips: v.len() })
+            rows.push(Row {
+                preset: preset.clone(),
+                stage: stage.into(),
+                p50_ms: quantile(&v, 0.5),
+                p99_ms: quantile(&v, 0.99),
+                clips: v.len(),
+            })
         };
         for st in &stages {
             push(st, clips.iter().map(|l| l.stages_ms.get(st).copied().unwrap_or(0.0)).collect());

@@ -81,6 +81,10 @@ fn sources(args: &PrepareArgs) -> Result<Vec<Source>> {
 
 pub fn prepare(args: PrepareArgs) -> Result<ExitCode> {
     let sources = sources(&args)?;
+    if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)
+            .map_err(|e| anyhow::anyhow!("cannot create `{}`: {e}", dir.display()))?;
+    }
     let opts = data::prepare::Options {
         size: args.size,
         fps: args.fps,

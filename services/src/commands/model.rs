@@ -112,20 +112,62 @@ pub fn quickstart(args: QuickstartArgs) -> Result<ExitCode> {
     let frames = args.runs.join("frames");
     let ckpt = args.runs.join(&args.preset);
     if !world.join("S00.hdf5").exists() {
-        step("synthetic world", &["synth".into(), "--out".into(), s(&world), "--subjects".into(), args.subjects.to_string(), "--minutes".into(), args.minutes.to_string(), "--seed".into(), args.seed.to_string()])?;
+        step(
+            "synthetic world",
+            &[
+                "synth".into(),
+                "--out".into(),
+                s(&world),
+                "--subjects".into(),
+                args.subjects.to_string(),
+                "--minutes".into(),
+                args.minutes.to_string(),
+                "--seed".into(),
+                args.seed.to_string(),
+            ],
+        )?;
     }
     if !clips.exists() {
         step(
             "clip dataset",
-            &["prepare".into(), "--dir".into(), s(&world), "--out".into(), s(&clips), "--size".into(), cfg.image_size.to_string(), "--history".into(), cfg.history.to_string(), "--horizon".into(), cfg.horizon.to_string()],
+            &[
+                "prepare".into(),
+                "--dir".into(),
+                s(&world),
+                "--out".into(),
+                s(&clips),
+                "--size".into(),
+                cfg.image_size.to_string(),
+                "--history".into(),
+                cfg.history.to_string(),
+                "--horizon".into(),
+                cfg.horizon.to_string(),
+            ],
         )?;
     }
     if !frames.join(model::checkpoint::Part::FrameEncoder.file_name()).exists() {
-        step("frame encoder", &["train-frames".into(), "--data".into(), s(&clips), "--out".into(), s(&frames), "--preset".into(), args.preset.clone(), "--device".into(), args.device.clone()])?;
+        step(
+            "frame encoder",
+            &[
+                "train-frames".into(),
+                "--data".into(),
+                s(&clips),
+                "--out".into(),
+                s(&frames),
+                "--preset".into(),
+                args.preset.clone(),
+                "--device".into(),
+                args.device.clone(),
+            ],
+        )?;
     }
-    let config = args.config.clone().unwrap_or_else(|| std::path::PathBuf::from(format!("configs/{}.toml", args.preset)));
+    let config = args
+        .config
+        .clone()
+        .unwrap_or_else(|| std::path::PathBuf::from(format!("configs/{}.toml", args.preset)));
     // The configuration's frame encoder is the one just trained.
-    let text = std::fs::read_to_string(&config).map_err(|e| anyhow!("cannot read `{}`: {e}", config.display()))?;
+    let text =
+        std::fs::read_to_string(&config).map_err(|e| anyhow!("cannot read `{}`: {e}", config.display()))?;
     let mut table: toml::Table = toml::from_str(&text)?;
     table.insert("frame_encoder".into(), toml::Value::String(s(&std::fs::canonicalize(&frames)?)));
     std::fs::create_dir_all(&ckpt)?;
@@ -133,7 +175,18 @@ pub fn quickstart(args: QuickstartArgs) -> Result<ExitCode> {
     std::fs::write(&resolved, toml::to_string(&table)?)?;
     step(
         &format!("training the `{}` preset", args.preset),
-        &["train".into(), "--config".into(), s(&resolved), "--data".into(), s(&clips), "--out".into(), s(&ckpt), "--resume".into(), "--device".into(), args.device.clone()],
+        &[
+            "train".into(),
+            "--config".into(),
+            s(&resolved),
+            "--data".into(),
+            s(&clips),
+            "--out".into(),
+            s(&ckpt),
+            "--resume".into(),
+            "--device".into(),
+            args.device.clone(),
+        ],
     )?;
     eprintln!("==> ready: `mmsim up` runs the simulator on `{}` with `{}`", clips.display(), ckpt.display());
     Ok(ExitCode::SUCCESS)

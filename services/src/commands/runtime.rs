@@ -9,7 +9,9 @@ use iceoryx2::prelude::*;
 use shared_types::pipeline::{Pipeline, ServiceKind};
 use shared_types::topic;
 
-use crate::cli::{EvalArgs, ReplayArgs, RunSelect, ServiceArgs, ServiceKindArg, StopArgs, SwapArgs, TopArgs, UpArgs};
+use crate::cli::{
+    EvalArgs, ReplayArgs, RunSelect, ServiceArgs, ServiceKindArg, StopArgs, SwapArgs, TopArgs, UpArgs,
+};
 use crate::plan::TopicPlan;
 use crate::run_dir::{self, RunDir, STATE_FILE};
 use crate::service::{self, Context, Ipc, ServiceStats};
@@ -34,6 +36,11 @@ pub fn prepare_pipeline(args: &UpArgs) -> Result<Pipeline> {
     }
     if let Some(dir) = &args.report {
         pipeline.run.report = Some(dir.clone());
+    }
+    if let Some(dir) = &args.weights {
+        for s in pipeline.services.iter_mut().filter(|s| s.kind == ServiceKind::Scorer) {
+            s.weights = Some(dir.clone());
+        }
     }
     if let Some(file) = &args.record {
         match pipeline.services.iter_mut().find(|s| s.kind == ServiceKind::Recorder) {
@@ -92,14 +99,24 @@ pub fn run_pipeline_with(
 }
 
 pub fn replay(args: ReplayArgs) -> Result<ExitCode> {
-    let up = UpArgs { pipeline: args.pipeline.clone(), clips: None, record: args.record.clone(), report: args.report.clone(), quiet: args.quiet };
+    let up = UpArgs {
+        pipeline: args.pipeline.clone(),
+        clips: None,
+        record: args.record.clone(),
+        report: args.report.clone(),
+        weights: None,
+        quiet: args.quiet,
+    };
     let mut pipeline = prepare_pipeline(&up)?;
     let ingest = pipeline
         .services
         .iter_mut()
         .find(|s| s.kind == ServiceKind::Ingest)
         .with_context(|| format!("`{}` has no ingest service to replace", args.pipeline.display()))?;
-    ingest.replay = Some(std::fs::canonicalize(&args.file).with_context(|| format!("cannot find `{}`", args.file.display()))?);
+    ingest.replay = Some(
+        std::fs::canonicalize(&args.file)
+            .with_context(|| format!("cannot find `{}`", args.file.display()))?,
+    );
     ingest.rate = match args.rate.as_str() {
         "fast" => shared_types::pipeline::Rate::Fast,
         "recorded" => shared_types::pipeline::Rate::Multiple(1.0),
@@ -110,7 +127,14 @@ pub fn replay(args: ReplayArgs) -> Result<ExitCode> {
 
 pub fn eval(args: EvalArgs) -> Result<ExitCode> {
     let report = args.report.clone().unwrap_or_else(|| PathBuf::from(format!("reports/eval-{}", args.split)));
-    let up = UpArgs { pipeline: args.pipeline.clone(), clips: args.clips, record: None, report: Some(report.clone()), quiet: args.quiet };
+    let up = UpArgs {
+        pipeline: args.pipeline.clone(),
+        clips: args.clips,
+        record: None,
+        report: Some(report.clone()),
+        weights: None,
+        quiet: args.quiet,
+    };
     let mut pipeline = prepare_pipeline(&up)?;
     pipeline.run.split = args.split.clone();
     let (code, run) = run_pipeline(pipeline, args.quiet)?;

@@ -147,12 +147,20 @@ fn replay(ctx: &Context, path: &std::path::Path) -> Result<(), ServiceError> {
         h.stamp_finished(Stage::Ingest, now_ns());
         match &mut outputs.pubs[o] {
             AnyPublisher::F32(p) => {
-                let v: Vec<f32> = r.data.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes"))).collect();
+                let v: Vec<f32> = r
+                    .data
+                    .chunks_exact(4)
+                    .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")))
+                    .collect();
                 p.publish(h, &v)?;
             }
             AnyPublisher::U8(p) => p.publish(h, &r.data)?,
             AnyPublisher::I32(p) => {
-                let v: Vec<i32> = r.data.chunks_exact(4).map(|b| i32::from_le_bytes(b.try_into().expect("4 bytes"))).collect();
+                let v: Vec<i32> = r
+                    .data
+                    .chunks_exact(4)
+                    .map(|b| i32::from_le_bytes(b.try_into().expect("4 bytes")))
+                    .collect();
                 p.publish(h, &v)?;
             }
         }

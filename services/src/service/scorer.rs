@@ -11,8 +11,8 @@ use serde::{Deserialize, Serialize};
 use shared_types::topic::TopicKind;
 use shared_types::{DType, Stage, TensorHeader};
 
-use crate::perceptual::Perceptual;
 use super::{Context, Flow, Handler, Inputs, Outputs, ServiceError, serve};
+use crate::perceptual::Perceptual;
 use crate::transport::{AnyPublisher, AnySubscriber, now_ns};
 
 /// Per-stage and end-to-end latency of one clip, in milliseconds.
@@ -143,10 +143,17 @@ impl Scorer<'_> {
             outputs.note_stage(now_ns() - started);
             if let Some(dir) = &self.ctx.pipeline.run.report {
                 let context = self.context.remove(&clip);
-                crate::report::write_clip_strip(dir, &report.scores, context.as_deref(), &pred, &truth, f, hh, ww)
-                    .map_err(|e| {
-                        ServiceError::Failed(format!("cannot write the strip of clip {clip}: {e}"))
-                    })?;
+                crate::report::write_clip_strip(
+                    dir,
+                    &report.scores,
+                    context.as_deref(),
+                    &pred,
+                    &truth,
+                    f,
+                    hh,
+                    ww,
+                )
+                .map_err(|e| ServiceError::Failed(format!("cannot write the strip of clip {clip}: {e}")))?;
             } else {
                 self.context.remove(&clip);
             }

@@ -96,7 +96,10 @@ fn flatten(prefix: &str, v: Value, out: &mut Vec<(String, Array)>) -> Result<(),
         Value::Dict(items) => {
             for (k, v) in items {
                 let Value::Str(k) = k else {
-                    return Err(PickleError::Malformed { at: 0, message: format!("a dict key under `{prefix}` is a {}, not a str", k.kind()) });
+                    return Err(PickleError::Malformed {
+                        at: 0,
+                        message: format!("a dict key under `{prefix}` is a {}, not a str", k.kind()),
+                    });
                 };
                 let path = if prefix.is_empty() { k } else { format!("{prefix}/{k}") };
                 flatten(&path, v, out)?;
@@ -107,8 +110,13 @@ fn flatten(prefix: &str, v: Value, out: &mut Vec<(String, Array)>) -> Result<(),
             out.push((prefix.to_string(), a));
             Ok(())
         }
-        Value::Array(None) => Err(PickleError::Malformed { at: 0, message: format!("array `{prefix}` has no data") }),
-        other => Err(PickleError::Malformed { at: 0, message: format!("`{prefix}` is a {}, not an array or dict", other.kind()) }),
+        Value::Array(None) => {
+            Err(PickleError::Malformed { at: 0, message: format!("array `{prefix}` has no data") })
+        }
+        other => Err(PickleError::Malformed {
+            at: 0,
+            message: format!("`{prefix}` is a {}, not an array or dict", other.kind()),
+        }),
     }
 }
 
@@ -148,7 +156,8 @@ impl Machine<'_> {
     }
 
     fn pop_mark(&mut self) -> Result<Vec<Value>, PickleError> {
-        let k = self.stack.iter().rposition(|v| matches!(v, Value::Mark)).ok_or_else(|| self.err("no mark"))?;
+        let k =
+            self.stack.iter().rposition(|v| matches!(v, Value::Mark)).ok_or_else(|| self.err("no mark"))?;
         let items = self.stack.split_off(k + 1);
         self.stack.pop();
         Ok(items)
@@ -210,7 +219,11 @@ impl Machine<'_> {
                         return Err(self.err("an integer wider than 64 bits"));
                     }
                     let raw = self.le(n)?;
-                    let v = if n > 0 && n < 8 && raw >> (8 * n - 1) & 1 == 1 { raw as i64 - (1i64 << (8 * n)) } else { raw as i64 };
+                    let v = if n > 0 && n < 8 && raw >> (8 * n - 1) & 1 == 1 {
+                        raw as i64 - (1i64 << (8 * n))
+                    } else {
+                        raw as i64
+                    };
                     self.stack.push(Value::Int(v));
                 }
                 b'G' => {
@@ -290,7 +303,12 @@ impl Machine<'_> {
                                 d.push((k, v));
                             }
                         }
-                        _ => return Err(PickleError::Malformed { at, message: "SETITEMS on a non-dict".into() }),
+                        _ => {
+                            return Err(PickleError::Malformed {
+                                at,
+                                message: "SETITEMS on a non-dict".into(),
+                            });
+                        }
                     }
                 }
                 b'a' => {
@@ -334,7 +352,8 @@ impl Machine<'_> {
                 }
                 b'h' | b'j' => {
                     let k = if op == b'h' { self.u8()? as u32 } else { self.le(4)? as u32 };
-                    let v = self.memo.get(&k).cloned().ok_or_else(|| self.err(format!("memo {k} is not set")))?;
+                    let v =
+                        self.memo.get(&k).cloned().ok_or_else(|| self.err(format!("memo {k} is not set")))?;
                     self.stack.push(v);
                 }
                 b'c' => {
@@ -364,7 +383,9 @@ impl Machine<'_> {
                         .map_err(|message| PickleError::Malformed { at, message })?;
                     self.stack.push(built);
                 }
-                other => return Err(self.err(format!("opcode 0x{other:02x} is not supported in a weights file"))),
+                other => {
+                    return Err(self.err(format!("opcode 0x{other:02x} is not supported in a weights file")));
+                }
             }
         }
     }
@@ -403,7 +424,8 @@ fn build(obj: Value, state: Value, byte_orders: &mut [Option<String>]) -> Result
         }
         Value::Array(None) => {
             // (version, shape, dtype, is_fortran, raw bytes)
-            let [_, Value::Tuple(shape), Value::Dtype(t, id), Value::Bool(fortran), raw] = st.as_slice() else {
+            let [_, Value::Tuple(shape), Value::Dtype(t, id), Value::Bool(fortran), raw] = st.as_slice()
+            else {
                 return Err("ndarray state is not (version, shape, dtype, fortran, data)".into());
             };
             let shape = shape
@@ -421,9 +443,14 @@ fn build(obj: Value, state: Value, byte_orders: &mut [Option<String>]) -> Result
             let Value::Bytes(raw) = raw else { return Err("ndarray data is not bytes".into()) };
             let n: usize = shape.iter().product();
             if raw.len() != 4 * n {
-                return Err(format!("ndarray of shape {shape:?} has {} bytes of data, expected {}", raw.len(), 4 * n));
+                return Err(format!(
+                    "ndarray of shape {shape:?} has {} bytes of data, expected {}",
+                    raw.len(),
+                    4 * n
+                ));
             }
-            let flat: Vec<f32> = raw.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes"))).collect();
+            let flat: Vec<f32> =
+                raw.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes"))).collect();
             let data = if *fortran && shape.len() > 1 { fortran_to_c(&flat, &shape) } else { flat };
             Ok(Value::Array(Some(Array { shape, data })))
         }
@@ -478,10 +505,15 @@ mod tests {
         // The same file with numpy's reconstructor moved to another module of the same name length.
         let evil = PROTOCOL_4.replace(&hex("numpy._core"), &hex("posix._core"));
         let err = read_arrays(&unhex(&evil)).unwrap_err();
-        assert!(matches!(&err, PickleError::Forbidden { name, .. } if name == "posix._core.multiarray._reconstruct"), "{err}");
+        assert!(
+            matches!(&err, PickleError::Forbidden { name, .. } if name == "posix._core.multiarray._reconstruct"),
+            "{err}"
+        );
         let mut p = vec![0x80, 2, b'c'];
         p.extend_from_slice(b"builtins\neval\n");
-        assert!(matches!(read_arrays(&p), Err(PickleError::Forbidden { name, .. }) if name == "builtins.eval"));
+        assert!(
+            matches!(read_arrays(&p), Err(PickleError::Forbidden { name, .. }) if name == "builtins.eval")
+        );
     }
 
     fn hex(s: &str) -> String {
@@ -499,6 +531,9 @@ mod tests {
     #[test]
     fn fortran_order_is_transposed_to_c() {
         // Fortran [[0, 1, 2], [3, 4, 5]] is stored 0 3 1 4 2 5.
-        assert_eq!(fortran_to_c(&[0.0, 3.0, 1.0, 4.0, 2.0, 5.0], &[2, 3]), vec![0.0, 1.0, 2.0, 3.0, 4.0, 5.0]);
+        assert_eq!(
+            fortran_to_c(&[0.0, 3.0, 1.0, 4.0, 2.0, 5.0], &[2, 3]),
+            vec![0.0, 1.0, 2.0, 3.0, 4.0, 5.0]
+        );
     }
 }
