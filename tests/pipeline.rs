@@ -150,7 +150,10 @@ fn a_killed_encoder_never_stalls_the_pipeline_and_the_masks_record_it() {
     // Clips about 0.1 s apart; the EMG encoder is not restarted. A generous deadline, so that
     // on a loaded machine no live encoder's feature misses it (the dead one is not waited for:
     // its topic has no publisher left).
-    let p = s.write("pipeline.toml", &pipeline(f, "4.0", "never", "").replace("deadline_ms = 600", "deadline_ms = 3000"));
+    let p = s.write(
+        "pipeline.toml",
+        &pipeline(f, "4.0", "never", "").replace("deadline_ms = 600", "deadline_ms = 3000"),
+    );
     let mut up = s.up(&p, &["--clips", "24"]);
     let state = s.wait_state(Duration::from_secs(120), |st| {
         st["stats"].get("scorer").is_some_and(|sc| {

@@ -9,9 +9,12 @@ use burn::prelude::*;
 
 use crate::checkpoint::CheckpointError;
 
+/// Tensors by name: shape and values.
+type Tensors = HashMap<String, (Vec<usize>, Vec<f32>)>;
+
 pub struct WeightFile {
     pub file: PathBuf,
-    tensors: HashMap<String, (Vec<usize>, Vec<f32>)>,
+    tensors: Tensors,
 }
 
 impl WeightFile {
@@ -62,7 +65,7 @@ impl WeightFile {
     }
 }
 
-fn read_safetensors(file: &Path) -> Result<HashMap<String, (Vec<usize>, Vec<f32>)>, CheckpointError> {
+fn read_safetensors(file: &Path) -> Result<Tensors, CheckpointError> {
     let bytes = std::fs::read(file).map_err(|source| CheckpointError::Io { file: file.into(), source })?;
     let st = safetensors::SafeTensors::deserialize(&bytes)
         .map_err(|e| CheckpointError::Corrupt { file: file.into(), cause: e.to_string() })?;
@@ -82,7 +85,7 @@ fn read_safetensors(file: &Path) -> Result<HashMap<String, (Vec<usize>, Vec<f32>
     Ok(out)
 }
 
-fn read_pytorch(file: &Path) -> Result<HashMap<String, (Vec<usize>, Vec<f32>)>, CheckpointError> {
+fn read_pytorch(file: &Path) -> Result<Tensors, CheckpointError> {
     let reader = burn_store::pytorch::PytorchReader::new(file)
         .map_err(|e| CheckpointError::Corrupt { file: file.into(), cause: e.to_string() })?;
     let mut out = HashMap::new();
