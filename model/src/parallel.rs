@@ -153,23 +153,6 @@ mod tests {
 
     type AB = Autodiff<TestBackend>;
 
-    fn random_batch(cfg: &SimulatorConfig, b: usize, device: &Device<AB>) -> Batch<AB> {
-        let t = cfg.history + cfg.horizon;
-        let s = cfg.image_size;
-        Batch {
-            frames: Tensor::random([b, t, 3, s, s], Distribution::Uniform(-1.0, 1.0), device),
-            signals: cfg
-                .modalities
-                .iter()
-                .map(|m| Tensor::random([b, t, m.frame_dim()], Distribution::Normal(0.0, 1.0), device))
-                .collect(),
-            present: Tensor::from_bool(
-                TensorData::new(vec![true; b * cfg.modalities.len()], [b, cfg.modalities.len()]),
-                device,
-            ),
-        }
-    }
-
     fn reversed(x: &Batch<AB>) -> Batch<AB> {
         let flip5 = |t: Tensor<AB, 5>| t.flip([0]);
         Batch {
@@ -234,7 +217,7 @@ mod tests {
         let schedule = dp.replicas[0].schedule.clone();
         // Shard B holds shard A's clips in reverse order, so the experts' batch norm has the same
         // statistics on each shard as on the whole batch; their timesteps and noise differ.
-        let a = random_batch(&cfg, 2, &device);
+        let a = Batch::<AB>::random(&cfg, 2, &device);
         let b = reversed(&a);
         let (ts_a, ts_b) = ([100, 700], [300, 900]);
         let eps_shape = [2, cfg.horizon, 3, cfg.image_size, cfg.image_size];

@@ -68,6 +68,24 @@ pub struct Batch<B: Backend> {
     pub present: Tensor<B, 2, Bool>,
 }
 
+impl<B: Backend> Batch<B> {
+    /// `b` clips of random frames (uniform in [-1, 1]) and signals (standard normal), every
+    /// modality present, from the backend's generator: for tests and benchmarks.
+    pub fn random(cfg: &SimulatorConfig, b: usize, device: &B::Device) -> Self {
+        use burn::tensor::Distribution;
+        let (t, s, m) = (cfg.history + cfg.horizon, cfg.image_size, cfg.modalities.len());
+        Self {
+            frames: Tensor::random([b, t, 3, s, s], Distribution::Uniform(-1.0, 1.0), device),
+            signals: cfg
+                .modalities
+                .iter()
+                .map(|m| Tensor::random([b, t, m.frame_dim()], Distribution::Normal(0.0, 1.0), device))
+                .collect(),
+            present: Tensor::from_bool(TensorData::new(vec![true; b * m], [b, m]), device),
+        }
+    }
+}
+
 /// The loss and its parts.
 pub struct Losses<B: Backend> {
     pub total: Tensor<B, 1>,
@@ -196,6 +214,27 @@ impl<B: Backend> Simulator<B> {
             + norm.clone() * w.norm as f32
             + align.clone() * w.align as f32;
         Losses { total, vdm, ssl, norm, align }
+    }
+
+    /// The whole model on `batch`'s context frames and signals: encoders, anchoring, fusion and
+    /// interaction, then the sampler. Output `[B, horizon, 3, H, W]` in [-1, 1].
+    pub fn predict(
+        &self,
+        batch: &Batch<B>,
+        schedule: &Schedule,
+        cfg: SamplerConfig,
+        noise: &mut Noise,
+    ) -> Tensor<B, 5> {
+        let h = self.config.history;
+        let context = batch.frames.clone().slice(s![.., 0..h, .., .., ..]);
+        let features: Vec<_> =
+            batch.signals.iter().enumerate().map(|(i, x)| self.encode(i, x.clone()).0).collect();
+        let cond = self.condition(
+            Tensor::stack::<4>(features, 2),
+            batch.present.clone(),
+            self.frame_features(context.clone()),
+        );
+        self.sample(context, cond.tokens, schedule, cfg, noise)
     }
 
     /// Samples the predicted frames of a clip (see [`sample_clip`]).

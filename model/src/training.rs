@@ -312,21 +312,8 @@ mod tests {
     type AB = Autodiff<TestBackend>;
 
     fn batch<Bk: Backend>(cfg: &SimulatorConfig, b: usize, device: &Device<Bk>) -> Batch<Bk> {
-        let t = cfg.history + cfg.horizon;
-        let s = cfg.image_size;
         Bk::seed(device, 11);
-        Batch {
-            frames: Tensor::random([b, t, 3, s, s], Distribution::Uniform(-1.0, 1.0), device),
-            signals: cfg
-                .modalities
-                .iter()
-                .map(|m| Tensor::random([b, t, m.frame_dim()], Distribution::Normal(0.0, 1.0), device))
-                .collect(),
-            present: Tensor::<Bk, 2, Bool>::from_bool(
-                TensorData::new(vec![true; b * cfg.modalities.len()], [b, cfg.modalities.len()]),
-                device,
-            ),
-        }
+        Batch::random(cfg, b, device)
     }
 
     #[test]

@@ -387,21 +387,15 @@ fn write_sample<B: AutodiffBackend>(
     let (h, t, size) = (cfg.history, cfg.history + cfg.horizon, cfg.image_size);
     let present = vec![vec![true; cfg.modalities.len()]];
     let b = batch::<B::InnerBackend>(&[data.read_normalized(clip)?], cfg, &present, device);
-    let context = b.frames.clone().slice(s![.., 0..h, .., .., ..]);
-    let features: Vec<_> = b.signals.iter().enumerate().map(|(i, x)| sim.encode(i, x.clone()).0).collect();
-    let cond = sim.condition(
-        Tensor::stack::<4>(features, 2),
-        b.present.clone(),
-        sim.frame_features(context.clone()),
-    );
     let sampler = SamplerConfig { kind: SamplerKind::DpmSolver2M, steps: 20, eta: 0.0 };
-    let pred = sim.sample(context.clone(), cond.tokens, &trainer.schedule, sampler, &mut Noise::new(7));
+    let pred = sim.predict(&b, &trainer.schedule, sampler, &mut Noise::new(7));
     let pixels = |x: Tensor<B::InnerBackend, 5>| -> Result<Vec<u8>> {
         let v = x.into_data().convert::<f32>().to_vec::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
         Ok(unit_to_pixels(&v))
     };
+    let context = pixels(b.frames.clone().slice(s![.., 0..h, .., .., ..]))?;
     let truth = pixels(b.frames.slice(s![.., h..t, .., .., ..]))?;
-    let (context, pred) = (pixels(context)?, pixels(pred)?);
+    let pred = pixels(pred)?;
     let dir = out.join("samples");
     std::fs::create_dir_all(&dir)?;
     let title = format!("step {}  clip {clip}", trainer.step);

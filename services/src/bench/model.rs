@@ -69,19 +69,6 @@ fn time<B: Backend>(device: &B::Device, repeats: usize, mut f: impl FnMut()) -> 
     )
 }
 
-fn random_batch<B: Backend>(cfg: &SimulatorConfig, b: usize, device: &B::Device) -> Batch<B> {
-    let (t, s) = (cfg.history + cfg.horizon, cfg.image_size);
-    let mut noise = Noise::new(1);
-    Batch {
-        frames: noise.normal::<B, 5>([b, t, 3, s, s], device).clamp(-1.0, 1.0),
-        signals: cfg.modalities.iter().map(|m| noise.normal::<B, 3>([b, t, m.frame_dim()], device)).collect(),
-        present: Tensor::from_bool(
-            TensorData::new(vec![true; b * cfg.modalities.len()], [b, cfg.modalities.len()]),
-            device,
-        ),
-    }
-}
-
 impl OnAutodiff for ModelBench {
     type Output = Result<Vec<Row>>;
 
@@ -102,7 +89,7 @@ impl OnAutodiff for ModelBench {
         let sim: Simulator<Inner<AB>> = cfg.init(&device);
         let schedule = Schedule::cosine(cfg.diffusion.timesteps);
         for &b in &self.batches {
-            let batch = random_batch::<Inner<AB>>(&cfg, b, &device);
+            let batch = Batch::<Inner<AB>>::random(&cfg, b, &device);
             let h = cfg.history;
             let t = h + cfg.horizon;
             let context = batch.frames.clone().slice(s![.., 0..h, .., .., ..]);
@@ -115,17 +102,11 @@ impl OnAutodiff for ModelBench {
             tracing::info!(batch = b, ms, "denoising step");
         }
         // One clip, end to end through the model (encoders, fusion, sampling), batch 1.
-        let batch = random_batch::<Inner<AB>>(&cfg, 1, &device);
+        let batch = Batch::<Inner<AB>>::random(&cfg, 1, &device);
         for &steps in &self.clip_steps {
             let sampler = SamplerConfig { kind: SamplerKind::DpmSolver2M, steps, eta: 0.0 };
             let ms = time::<Inner<AB>>(&device, self.repeats.min(5), || {
-                let h = cfg.history;
-                let z = sim.frame_features(batch.frames.clone().slice(s![.., 0..h, .., .., ..]));
-                let feats: Vec<_> =
-                    batch.signals.iter().enumerate().map(|(i, x)| sim.encode(i, x.clone()).0).collect();
-                let cond = sim.condition(Tensor::stack::<4>(feats, 2), batch.present.clone(), z);
-                let context = batch.frames.clone().slice(s![.., 0..h, .., .., ..]);
-                let _ = sim.sample(context, cond.tokens, &schedule, sampler, &mut Noise::new(3));
+                let _ = sim.predict(&batch, &schedule, sampler, &mut Noise::new(3));
             });
             rows.push(row(&format!("clip@{steps}"), 1, ms, Some(cfg.unet.flops(1) * steps as u64)));
             tracing::info!(steps, ms, "clip");
@@ -134,7 +115,7 @@ impl OnAutodiff for ModelBench {
         if self.train_batch > 0 {
             let model: Simulator<AB> = cfg.init(&device);
             let mut trainer = Trainer::<AB>::new(model, OptimConfig::default(), 0);
-            let batch = random_batch::<AB>(&cfg, self.train_batch, &device);
+            let batch = Batch::<AB>::random(&cfg, self.train_batch, &device);
             let ms = time::<AB>(&device, self.repeats.min(5), || {
                 trainer.step(&batch);
             });
