@@ -181,7 +181,12 @@ fn a_killed_encoder_never_stalls_the_pipeline_and_the_masks_record_it() {
         "clips before it had every modality"
     );
     for c in &without {
-        assert_eq!(c["modalities"], "hand_pose+hand_force+body_pose", "only EMG is missing");
+        assert_eq!(
+            c["modalities"],
+            "hand_pose+hand_force+body_pose",
+            "only EMG is missing; log:\n{}",
+            s.up_log()
+        );
     }
 }
 
@@ -350,8 +355,9 @@ fn the_robustness_study_stops_and_starts_encoders_of_one_running_pipeline() {
             assert_eq!(
                 f.as_str().unwrap(),
                 wanted.join("+"),
-                "{}: fused exactly the running encoders",
-                row["condition"]
+                "{}: fused exactly the running encoders; log:\n{}",
+                row["condition"],
+                s.up_log()
             );
         }
     }

@@ -21,9 +21,19 @@ pub fn mmsim() -> Command {
     Command::new(env!("CARGO_BIN_EXE_mmsim"))
 }
 
-/// A scratch directory with its own run base, so tests never see each other's runs.
+/// A scratch directory with its own run base, so tests never see each other's runs. A failing
+/// test keeps it (its path is printed), with the run's service logs, for inspection.
 pub struct Scratch {
     pub dir: tempfile::TempDir,
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            self.dir.disable_cleanup(true);
+            eprintln!("kept for inspection: {}", self.dir.path().display());
+        }
+    }
 }
 
 impl Scratch {
@@ -45,14 +55,15 @@ impl Scratch {
         p
     }
 
-    /// `mmsim <args>` with this scratch's run base, output captured.
+    /// `mmsim <args>` with this scratch's run base, output captured; the services log at
+    /// `info` unless `MMSIM_TEST_LOG` gives another `RUST_LOG` filter.
     pub fn cmd(&self, args: &[&str]) -> Command {
         no_hdf5_locks();
         let mut c = mmsim();
         c.args(args)
             .current_dir(self.dir.path())
             .env("MMSIM_RUN_BASE", self.runs())
-            .env("RUST_LOG", "info,iceoryx2=warn");
+            .env("RUST_LOG", std::env::var("MMSIM_TEST_LOG").unwrap_or("info,iceoryx2=warn".into()));
         c
     }
 

@@ -39,8 +39,7 @@ struct Pending {
     first_seen: Instant,
 }
 
-struct FusionService<'c, B: Backend> {
-    ctx: &'c Context,
+struct FusionService<B: Backend> {
     cfg: SimulatorConfig,
     fusion: Fusion<B>,
     frame_encoder: FrameEncoder<B>,
@@ -88,7 +87,6 @@ impl OnBackend for Job<'_> {
         let context_input = context_input
             .ok_or_else(|| ServiceError::Failed("fusion needs `video/context` as an input".into()))?;
         let mut service = FusionService {
-            ctx,
             deadline: Duration::from_millis(ctx.pipeline.run.deadline_ms),
             cfg,
             fusion,
@@ -109,7 +107,7 @@ impl OnBackend for Job<'_> {
     }
 }
 
-impl<B: Backend> FusionService<'_, B> {
+impl<B: Backend> FusionService<B> {
     /// The condition tokens of one clip from its context frames and the features present.
     fn fuse_tensors(&self, context: &[u8], features: &[Option<Vec<f32>>]) -> Vec<f32> {
         let c = &self.cfg;
@@ -149,13 +147,21 @@ impl<B: Backend> FusionService<'_, B> {
         }))
     }
 
-    /// Fuses every clip that is complete, or whose deadline has passed.
+    /// Takes in everything queued on every input, then fuses every clip that is complete, or
+    /// whose deadline has passed.
+    ///
+    /// Liveness is read before the queues are drained: an encoder that sends its last feature
+    /// and exits (at the end of a stream, or when stopped) is seen as gone only once that
+    /// feature is already in its queue, so it is taken in here rather than missed.
     fn flush(&mut self, inputs: &Inputs, outputs: &mut Outputs, force: bool) -> Result<(), ServiceError> {
-        let now = Instant::now();
         // A feature topic without a publisher has no encoder alive: nothing to wait for.
         let alive: Vec<bool> = (0..self.cfg.modalities.len())
             .map(|k| self.feature_inputs.iter().any(|(&i, &kk)| kk == k && inputs.subs[i].publishers() > 0))
             .collect();
+        for i in 0..inputs.subs.len() {
+            self.receive(inputs, i)?;
+        }
+        let now = Instant::now();
         let ready: Vec<u64> = self
             .pending
             .iter()
@@ -216,13 +222,11 @@ impl<B: Backend> FusionService<'_, B> {
             h.flags = shared_types::header::FLAG_END_OF_STREAM;
             p.publish(h, &[0.0])?;
         }
-        let _ = self.ctx;
         Ok(())
     }
-}
 
-impl<B: Backend> Handler for FusionService<'_, B> {
-    fn on_input(&mut self, inputs: &Inputs, outputs: &mut Outputs, i: usize) -> Result<Flow, ServiceError> {
+    /// Takes in the samples queued on input `i`.
+    fn receive(&mut self, inputs: &Inputs, i: usize) -> Result<(), ServiceError> {
         if i == self.context_input {
             let AnySubscriber::U8(sub) = &inputs.subs[i] else {
                 return Err(ServiceError::Failed("`video/context` must carry u8".into()));
@@ -260,22 +264,28 @@ impl<B: Backend> Handler for FusionService<'_, B> {
         } else if let AnySubscriber::F32(s) = &inputs.subs[i] {
             while s.receive()?.is_some() {}
         }
+        Ok(())
+    }
+
+    /// Fuses what is ready; once the stream has ended and every clip with context is fused,
+    /// passes the end on. (Clips without context can never be fused.)
+    fn advance(&mut self, inputs: &Inputs, outputs: &mut Outputs) -> Result<Flow, ServiceError> {
         self.flush(inputs, outputs, false)?;
         if self.ended && self.pending.values().all(|p| p.context.is_none()) {
-            // Clips without context can never be fused: the stream is over.
             self.send_end(outputs)?;
             return Ok(Flow::Stop);
         }
         Ok(Flow::Continue)
     }
+}
+
+impl<B: Backend> Handler for FusionService<B> {
+    fn on_input(&mut self, inputs: &Inputs, outputs: &mut Outputs, _: usize) -> Result<Flow, ServiceError> {
+        self.advance(inputs, outputs)
+    }
 
     fn on_timeout(&mut self, inputs: &Inputs, outputs: &mut Outputs) -> Result<Flow, ServiceError> {
-        self.flush(inputs, outputs, false)?;
-        if self.ended && self.pending.values().all(|p| p.context.is_none()) {
-            self.send_end(outputs)?;
-            return Ok(Flow::Stop);
-        }
-        Ok(Flow::Continue)
+        self.advance(inputs, outputs)
     }
 
     fn next_timeout(&self) -> Option<Duration> {
