@@ -186,8 +186,8 @@ impl<B: Backend> Conv2d<B> {
             }
             ConvMode::Gemm => self.forward_gemm(x),
         };
-        let o = self.bias.dims()[0];
-        y + self.bias.val().reshape([1, o, 1, 1])
+        let [n, o, _, _] = y.dims();
+        y + per_item(self.bias.val(), n).reshape([n, o, 1, 1])
     }
 
     fn forward_gemm(&self, x: Tensor<B, 4>) -> Tensor<B, 4> {
@@ -248,7 +248,7 @@ impl<B: Backend> TemporalConv<B> {
             let options = burn::tensor::ops::ConvOptions::new([1, 1], [1, 0], [1, 1], 1);
             let y = self.compute.output(burn::tensor::module::conv2d(xs, weight, None, options));
             let y = y.swap_dims(1, 2).reshape([b, t, o, h, w]);
-            return y + self.bias.val().reshape([1, 1, o, 1, 1]);
+            return y + per_item(self.bias.val(), b * t).reshape([b, t, o, 1, 1]);
         }
         // Three shifted copies in time, then one product over (shift, channel).
         let xc = self.compute.cast(x);
@@ -259,7 +259,7 @@ impl<B: Backend> TemporalConv<B> {
         let weight = self.weight.val().permute([0, 2, 1]).reshape([1, o, 3 * c]);
         let y = self.compute.cast(weight).matmul(cols);
         let y = self.compute.output(y).reshape([b, t, o, h, w]);
-        y + self.bias.val().reshape([1, 1, o, 1, 1])
+        y + per_item(self.bias.val(), b * t).reshape([b, t, o, 1, 1])
     }
 }
 
@@ -307,9 +307,20 @@ impl<B: Backend> GroupNorm<B> {
         let var = (g.clone().square().matmul(ones) - mean.clone().square()).clamp_min(0.0);
         let y = (g - mean) / (var + self.epsilon).sqrt();
         let mut shape = [1usize; D];
+        shape[0] = n;
         shape[1] = c;
-        y.reshape(dims) * self.gamma.val().reshape(shape) + self.beta.val().reshape(shape)
+        y.reshape(dims) * per_item(self.gamma.val(), n).reshape(shape)
+            + per_item(self.beta.val(), n).reshape(shape)
     }
+}
+
+/// A per-channel vector repeated for each of `n` items, `[n, C]`, so that adding or
+/// multiplying it over `[n, C, ...]` broadcasts a scalar per row of `[n·C, rest]`: flex's fast
+/// path. A `[1, C, 1, 1]` operand instead falls back to an element-by-element walk, which took
+/// a fifth of a `tiny` training step.
+fn per_item<B: Backend>(v: Tensor<B, 1>, n: usize) -> Tensor<B, 2> {
+    let c = v.dims()[0];
+    v.reshape([1, c]).repeat_dim(0, n)
 }
 
 /// Multi-head scaled dot-product attention over `[N, L, C]` token sets.
