@@ -62,7 +62,7 @@ fn fixture() -> &'static Fixture {
             "--preset",
             "tiny",
             "--steps",
-            "30",
+            "300",
             "--batch-size",
             "8",
         ]);

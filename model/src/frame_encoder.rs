@@ -106,6 +106,41 @@ impl<B: Backend> FrameEncoder<B> {
     }
 }
 
+/// How much `z_x` varies over a set of clips: a collapsed encoder (one latent for every frame)
+/// leaves the simulator's anchor, interaction and `L_NORM` without signal.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LatentSpread {
+    /// Root mean square of `z_x`.
+    pub rms: f32,
+    /// Root mean square of `z_x` minus its mean over the clips' frames.
+    pub spread: f32,
+    /// Root mean square of `z_{x_t} − z_{x_{t−1}}` within clips.
+    pub change: f32,
+}
+
+impl LatentSpread {
+    /// Spread below this fraction of the latent's size counts as collapsed.
+    pub const COLLAPSED: f32 = 0.1;
+
+    pub fn collapsed(&self) -> bool {
+        self.spread.is_nan() || self.spread < Self::COLLAPSED * self.rms
+    }
+}
+
+/// # Shapes
+/// - `z`: `[B, T, d]` (`z_x` of each clip's frames, `T ≥ 2`)
+pub fn latent_spread<B: Backend>(z: Tensor<B, 3>) -> LatentSpread {
+    let [b, t, d] = z.dims();
+    let rms = |x: Tensor<B, 3>| x.square().mean().sqrt().into_scalar().elem::<f32>();
+    let flat = z.clone().reshape([1, b * t, d]);
+    let centred = flat.clone() - flat.mean_dim(1);
+    LatentSpread {
+        rms: rms(z.clone()),
+        spread: rms(centred),
+        change: rms(z.clone().slice(s![.., 1..t, ..]) - z.slice(s![.., 0..t - 1, ..])),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -120,5 +155,19 @@ mod tests {
         let z = fe.encode(x);
         assert_eq!(z.dims(), [2, 24]);
         assert_eq!(fe.decode(z).dims(), [2, 3, 32, 32]);
+    }
+
+    #[test]
+    fn a_constant_latent_counts_as_collapsed_and_a_varied_one_does_not() {
+        let dev = Default::default();
+        let same = Tensor::<TestBackend, 3>::ones([2, 3, 4], &dev);
+        let s = latent_spread(same);
+        assert!(s.collapsed() && s.spread == 0.0 && s.change == 0.0 && (s.rms - 1.0).abs() < 1e-6);
+        // Frames 0, 1, 2 of each clip at 0, 1, 2 in every channel: mean 1, spread √(2/3), change 1.
+        let ramp =
+            Tensor::<TestBackend, 1>::from_floats([0.0, 1.0, 2.0], &dev).reshape([1, 3, 1]).expand([2, 3, 4]);
+        let s = latent_spread(ramp);
+        assert!(!s.collapsed());
+        assert!((s.spread - (2.0f32 / 3.0).sqrt()).abs() < 1e-6 && (s.change - 1.0).abs() < 1e-6);
     }
 }

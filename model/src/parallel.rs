@@ -149,7 +149,6 @@ mod tests {
     use crate::diffusion::Noise;
     use burn::backend::Autodiff;
     use burn::module::{ModuleVisitor, Param};
-    use burn::tensor::Distribution;
 
     type AB = Autodiff<TestBackend>;
 

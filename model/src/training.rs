@@ -307,7 +307,6 @@ mod tests {
     use crate::TestBackend;
     use crate::config::SimulatorConfig;
     use burn::backend::Autodiff;
-    use burn::tensor::Distribution;
 
     type AB = Autodiff<TestBackend>;
 

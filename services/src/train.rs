@@ -23,7 +23,7 @@ use burn_store::ModuleSnapshot;
 use model::checkpoint::{self, Part};
 use model::config::SimulatorConfig;
 use model::diffusion::{Noise, SamplerConfig};
-use model::frame_encoder::FrameEncoder;
+use model::frame_encoder::{FrameEncoder, LatentSpread, latent_spread};
 use model::parallel::DataParallel;
 use model::simulator::Simulator;
 use model::training::{OptimConfig, StepLosses, Trainer};
@@ -255,7 +255,16 @@ fn train<B: AutodiffBackend>(job: TrainJob, devices: Vec<B::Device>) -> Result<V
         Some(p) => {
             let file = if p.is_dir() { p.join(Part::FrameEncoder.file_name()) } else { p.clone() };
             sim.frame_encoder = checkpoint::load_module(sim.frame_encoder, &file)?;
-            tracing::info!(file = %file.display(), "frame encoder loaded (frozen)");
+            let spread = spread_on(&sim.frame_encoder.valid(), &cfg, &data, &train_idx, &device)?;
+            tracing::info!(file = %file.display(), ?spread, "frame encoder loaded (frozen)");
+            if spread.collapsed() {
+                tracing::warn!(
+                    file = %file.display(),
+                    "z_x hardly varies across frames (spread {:.4} of size {:.4}): the anchor and L_NORM carry no signal and the model will not learn to use the actions; train the frame encoder longer (`mmsim train-frames --steps`)",
+                    spread.spread,
+                    spread.rms
+                );
+            }
         }
         None => tracing::warn!(
             "no `frame_encoder` in the training file: z_x comes from an untrained, frozen encoder; run `mmsim train-frames` first"
@@ -327,13 +336,26 @@ fn train<B: AutodiffBackend>(job: TrainJob, devices: Vec<B::Device>) -> Result<V
         }
         let last = trainer.step == job.file.steps;
         if !val_idx.is_empty() && (trainer.step % job.file.validate_every == 0 || last) {
-            let v = validate(&trainer, &data, &val_idx, &device)?;
-            writeln!(
-                csv,
-                "{},val,{},{},{},{},{},0,{secs:.1}",
-                trainer.step, v.total, v.vdm, v.ssl, v.norm, v.align
-            )?;
-            tracing::info!(step = trainer.step, val_loss = v.total, "validation");
+            let [v, blind] =
+                [true, false].map(|sensors| validate(&trainer, &data, &val_idx, sensors, &device));
+            let (v, blind) = (v?, blind?);
+            for (split, l) in [("val", &v), ("val_no_action", &blind)] {
+                writeln!(
+                    csv,
+                    "{},{split},{},{},{},{},{},0,{secs:.1}",
+                    trainer.step, l.total, l.vdm, l.ssl, l.norm, l.align
+                )?;
+            }
+            // How much the sensors lower the denoising loss: zero while the model ignores them.
+            let action_gain = 1.0 - v.vdm / blind.vdm.max(f32::MIN_POSITIVE);
+            tracing::info!(
+                step = trainer.step,
+                val_loss = v.total,
+                val_vdm = v.vdm,
+                val_vdm_no_action = blind.vdm,
+                action_gain,
+                "validation"
+            );
         }
         if trainer.step % job.file.checkpoint_every == 0 || last {
             save(&trainer, &job.out)?;
@@ -346,18 +368,20 @@ fn train<B: AutodiffBackend>(job: TrainJob, devices: Vec<B::Device>) -> Result<V
     Ok(history)
 }
 
-/// The EMA model's loss on the validation clips, at fixed timesteps and noise.
+/// The EMA model's loss on the validation clips, at fixed timesteps and noise, with every
+/// modality present (`sensors`) or every one masked (the no-action baseline).
 fn validate<B: AutodiffBackend>(
     trainer: &Trainer<B>,
     data: &ClipDataset,
     idx: &[usize],
+    sensors: bool,
     device: &B::Device,
 ) -> Result<StepLosses> {
     let cfg = &trainer.model.config;
     let mut sum = StepLosses::default();
     for (k, chunk) in idx.chunks(4).enumerate() {
         let clips = chunk.iter().map(|&i| data.read_normalized(i)).collect::<Result<Vec<_>, _>>()?;
-        let present = vec![vec![true; cfg.modalities.len()]; clips.len()];
+        let present = vec![vec![sensors; cfg.modalities.len()]; clips.len()];
         let b = batch::<B::InnerBackend>(&clips, cfg, &present, device);
         let ts: Vec<i64> =
             (0..clips.len()).map(|i| ((k * 4 + i) * 97 % trainer.schedule.len()) as i64).collect();
@@ -456,7 +480,7 @@ fn resume<B: AutodiffBackend>(trainer: &mut Trainer<B>, out: &Path) -> Result<()
 /// Redraws the loss curve from the CSV log.
 pub fn plot_losses(csv: &Path, png: &Path) -> Result<()> {
     let text = std::fs::read_to_string(csv)?;
-    let (mut train, mut val, mut vdm) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut train, mut val, mut blind, mut vdm) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for line in text.lines().skip(1) {
         let f: Vec<&str> = line.split(',').collect();
         if f.len() < 4 {
@@ -468,6 +492,8 @@ pub fn plot_losses(csv: &Path, png: &Path) -> Result<()> {
         };
         if f[1] == "val" {
             val.push((step, total));
+        } else if f[1] == "val_no_action" {
+            blind.push((step, total));
         } else {
             train.push((step, total));
             vdm.push((step, v * 10.0));
@@ -484,6 +510,7 @@ pub fn plot_losses(csv: &Path, png: &Path) -> Result<()> {
         Series { label: "train loss", points: smooth(&train) },
         Series { label: "train 10 L_VDM", points: smooth(&vdm) },
         Series { label: "val loss (EMA)", points: val },
+        Series { label: "val loss, no action", points: blind },
     ];
     line_plot(png, "mmsim training loss", "step", &series, true)?;
     Ok(())
@@ -501,8 +528,31 @@ pub struct FramesJob {
     pub progress: bool,
 }
 
+/// What `mmsim train-frames` reports: the reconstruction loss at the first and last step, and
+/// the trained latent's spread over the training clips.
+pub struct FramesReport {
+    pub first: f32,
+    pub last: f32,
+    pub spread: LatentSpread,
+}
+
+/// `z_x`'s spread over (up to 64 of) the training clips.
+pub fn spread_on<B: Backend>(
+    fe: &FrameEncoder<B>,
+    cfg: &SimulatorConfig,
+    data: &ClipDataset,
+    idx: &[usize],
+    device: &B::Device,
+) -> Result<LatentSpread> {
+    let clips = idx.iter().take(64).map(|&i| data.read(i)).collect::<Result<Vec<_>, _>>()?;
+    let (t, s) = (cfg.history + cfg.horizon, cfg.image_size);
+    let px: Vec<f32> = clips.iter().flat_map(|c| crate::batches::pixels_to_unit(&c.frames)).collect();
+    let frames = Tensor::<B, 5>::from_data(TensorData::new(px, [clips.len(), t, 3, s, s]), device);
+    Ok(latent_spread(model::simulator::frame_features(fe, cfg, frames)))
+}
+
 impl OnAutodiff for FramesJob {
-    type Output = Result<(f32, f32)>;
+    type Output = Result<FramesReport>;
 
     fn run<B: AutodiffBackend>(self, device: B::Device) -> Self::Output {
         let cfg = SimulatorConfig::preset(&self.preset)?;
@@ -545,7 +595,9 @@ impl OnAutodiff for FramesJob {
         }
         pb.finish_and_clear();
         std::fs::create_dir_all(&self.out)?;
-        checkpoint::save_module(&fe.valid(), &self.out.join(Part::FrameEncoder.file_name()))?;
-        Ok((first, last))
+        let fe = fe.valid();
+        checkpoint::save_module(&fe, &self.out.join(Part::FrameEncoder.file_name()))?;
+        let spread = spread_on(&fe, &cfg, &data, &idx, &device)?;
+        Ok(FramesReport { first, last, spread })
     }
 }

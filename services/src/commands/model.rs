@@ -4,6 +4,7 @@ use std::process::ExitCode;
 
 use anyhow::{Result, anyhow};
 use model::config::SimulatorConfig;
+use model::frame_encoder::LatentSpread;
 
 use crate::backend::{DeviceSpec, dispatch_autodiff};
 use crate::cli::{ModelInfoArgs, QuickstartArgs, TrainArgs, TrainFramesArgs};
@@ -28,8 +29,23 @@ pub fn train_frames(args: TrainFramesArgs) -> Result<ExitCode> {
         seed: args.seed,
         progress: progress(),
     };
-    let (first, last) = dispatch_autodiff(device(&args.device)?, job)??;
-    println!("frame encoder: reconstruction loss {first:.4} → {last:.4}; written to {}", args.out.display());
+    let r = dispatch_autodiff(device(&args.device)?, job)??;
+    let z = r.spread;
+    println!(
+        "frame encoder: reconstruction loss {:.4} → {:.4}; z_x rms {:.3}, spread {:.3}, frame-to-frame change {:.3}; written to {}",
+        r.first,
+        r.last,
+        z.rms,
+        z.spread,
+        z.change,
+        args.out.display()
+    );
+    if z.collapsed() {
+        tracing::warn!(
+            "z_x hardly varies across frames (spread below {:.0} % of its size): the simulator cannot anchor its actions on it; train longer (`--steps`)",
+            LatentSpread::COLLAPSED * 100.0
+        );
+    }
     Ok(ExitCode::SUCCESS)
 }
 
