@@ -371,12 +371,15 @@ fn the_robustness_study_stops_and_starts_encoders_of_one_running_pipeline() {
 /// held-out subject better with its sensors than the same net with every modality masked (which
 /// training also sees, through whole-action dropout).
 ///
-/// Not in the default run: the model only starts to use the actions after about 1000 steps
-/// (9 minutes on 2 cores). At 200-300 steps the validation loss with and without sensors agrees
-/// to 0.1 %, whatever the attention layout, initialisation or frame history; at 1000 steps the
-/// held-out MSE was 3.5 % lower with the sensors (docs/BENCHMARKS.md).
+/// Fails today, so it is not in the default run (it also takes 12 minutes on 2 cores). At
+/// 200-300 steps the validation loss with and without sensors agrees to 0.1 %, whatever the
+/// attention layout, initialisation or frame history. At 1000 steps the sensors lower the
+/// validation subject's denoising loss by 4 %, but the held-out subject's sampled MSE is 0.00549
+/// with them against 0.00496 without; on another draw of the world it was 3.5 % lower with them
+/// (docs/BENCHMARKS.md). The tiny model's use of the actions does not yet carry over to a new
+/// subject reliably.
 #[test]
-#[ignore = "slow: 1000 CPU training steps (about 9 minutes on 2 cores); run with --ignored"]
+#[ignore = "fails today: at 1000 steps the held-out MSE is 0.00549 with sensors against 0.00496 without; run with --ignored (12 minutes)"]
 fn a_briefly_trained_model_beats_its_no_action_baseline_on_the_held_out_subject() {
     let f = fixture();
     let s = Scratch::new();
