@@ -285,7 +285,7 @@ pub struct GroupNorm<B: Backend> {
 
 impl<B: Backend> GroupNorm<B> {
     pub fn new(groups: usize, channels: usize, device: &B::Device) -> Self {
-        assert!(channels % groups == 0, "{channels} channels do not split into {groups} groups");
+        assert!(channels.is_multiple_of(groups), "{channels} channels do not split into {groups} groups");
         Self {
             gamma: Initializer::Ones.init([channels], device),
             beta: Initializer::Zeros.init([channels], device),

@@ -269,7 +269,7 @@ impl<B: AutodiffBackend> Trainer<B> {
         self.step += 1;
         if self.step <= self.cfg.ema_after {
             self.ema = self.model.valid();
-        } else if self.step % self.cfg.ema_every == 0 {
+        } else if self.step.is_multiple_of(self.cfg.ema_every) {
             self.ema_updates += 1;
             let warm = 1.0 - (1.0 + self.ema_updates as f64).powf(-2.0 / 3.0);
             self.ema = ema_update(self.ema.clone(), &self.model.valid(), warm.clamp(0.0, self.cfg.ema_decay));

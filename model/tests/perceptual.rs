@@ -208,6 +208,6 @@ fn missing_and_corrupt_weight_files_name_the_file_and_the_tensor() {
         "{text}"
     );
     let err =
-        Lpips::<B>::load_heads(&fixture("lpips_golden.json"), &device).err().expect("an error").to_string();
+        Lpips::<B>::load_heads(&fixture("lpips_golden.json"), &device).expect_err("an error").to_string();
     assert!(err.contains("lpips_golden.json"), "{err}");
 }

@@ -92,7 +92,7 @@ fn check_shm(plan: &TopicPlan) -> Finding {
     let need = plan.worst_case_bytes();
     match statvfs("/dev/shm") {
         Ok(st) => {
-            let free = st.blocks_available() as u64 * st.fragment_size() as u64;
+            let free = st.blocks_available() * st.fragment_size();
             let shown = format!(
                 "/dev/shm has {} free; the pipeline needs at most {} ({} topics)",
                 human(free),

@@ -177,13 +177,15 @@ impl TopicPlan {
     }
 }
 
-/// `(topic, dtype, max elements)` of each output of `s`; `None` while a relay's input is not
-/// planned yet.
+/// A planned output: topic, dtype, most elements per message.
+type OutputShape = (String, DType, usize);
+
+/// The planned outputs of `s`; `None` while a relay's input is not planned yet.
 fn output_shapes(
     s: &shared_types::pipeline::ServiceConfig,
     geometry: Option<&Geometry>,
     plan: &TopicPlan,
-) -> Result<Option<Vec<(String, DType, usize)>>, PlanError> {
+) -> Result<Option<Vec<OutputShape>>, PlanError> {
     let mut out = Vec::new();
     match s.kind {
         ServiceKind::PatternSource => {

@@ -193,12 +193,11 @@ fn drive(
         let mut scored = 0;
         let start = Instant::now();
         while scored < per_pass {
-            if let Some(r) = metrics.receive_timeout(Duration::from_millis(500))? {
-                if let Ok(v) = serde_json::from_slice::<serde_json::Value>(r.payload())
-                    && v["clip_id"].as_u64().is_some_and(|c| c >= lo && c < hi)
-                {
-                    scored += 1;
-                }
+            if let Some(r) = metrics.receive_timeout(Duration::from_millis(500))?
+                && let Ok(v) = serde_json::from_slice::<serde_json::Value>(r.payload())
+                && v["clip_id"].as_u64().is_some_and(|c| c >= lo && c < hi)
+            {
+                scored += 1;
             }
             if start.elapsed() > Duration::from_secs(3600) || state(run).is_some_and(|s| !s.running) {
                 bail!("pass {pass} (`{}`) did not finish: {scored} of {per_pass} clips scored", cond.name);

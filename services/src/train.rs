@@ -273,7 +273,7 @@ fn train<B: AutodiffBackend>(job: TrainJob, devices: Vec<B::Device>) -> Result<V
     let train_dir = job.out.join(TRAIN_DIR);
     let resuming = job.resume && train_dir.join("state.json").exists();
     let mut trainer = if devices.len() > 1 {
-        if job.file.batch_size % devices.len() != 0 {
+        if !job.file.batch_size.is_multiple_of(devices.len()) {
             bail!("batch_size {} does not split evenly over {} devices", job.file.batch_size, devices.len());
         }
         if resuming {

@@ -118,13 +118,15 @@ impl UNet3dConfig {
         }
         for (l, m) in self.channel_mults.iter().enumerate() {
             let c = self.base_channels * m;
-            if c % self.norm_groups.min(c) != 0 {
+            if !c.is_multiple_of(self.norm_groups.min(c)) {
                 return Err(format!(
                     "level {l} has {c} channels, not divisible into {} groups",
                     self.norm_groups
                 ));
             }
-            if self.attention_resolutions.contains(&(self.image_size >> l)) && c % self.head_dim != 0 {
+            if self.attention_resolutions.contains(&(self.image_size >> l))
+                && !c.is_multiple_of(self.head_dim)
+            {
                 return Err(format!(
                     "level {l} has {c} channels, not divisible into heads of {}",
                     self.head_dim

@@ -209,6 +209,8 @@ impl Recording {
         let original_row = |i: usize| keep.get(i).copied().unwrap_or(i);
         // Order first: a timestamp that goes back is an error, equal ones are repaired below.
         for i in 1..s.time.len() {
+            // Negated so that a NaN timestamp counts as going back.
+            #[allow(clippy::neg_cmp_op_on_partial_ord)]
             if !(s.time[i] >= s.time[i - 1]) {
                 return Err(DataError::NonMonotonic {
                     file: self.path.clone(),

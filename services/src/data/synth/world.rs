@@ -231,7 +231,7 @@ impl World {
         let d_el = s.hand_pitch - s.object_el;
         let touching = (d_az * d_az + d_el * d_el).sqrt() < TOUCH_RAD;
 
-        let closure_target = if (tg.grasp && touching) || s.grasped && tg.grasp {
+        let closure_target = if tg.grasp && (touching || s.grasped) {
             0.9
         } else if tg.squeeze {
             0.75
