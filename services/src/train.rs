@@ -348,12 +348,17 @@ fn train<B: AutodiffBackend>(job: TrainJob, devices: Vec<B::Device>) -> Result<V
             }
             // How much the sensors lower the denoising loss: zero while the model ignores them.
             let action_gain = 1.0 - v.vdm / blind.vdm.max(f32::MIN_POSITIVE);
+            // What a user sees: sampled clips, which a small denoising gain need not improve.
+            let [sampled, sampled_blind] =
+                [true, false].map(|sensors| sampled_mse(&trainer, &data, &val_idx, sensors, &device));
             tracing::info!(
                 step = trainer.step,
                 val_loss = v.total,
                 val_vdm = v.vdm,
                 val_vdm_no_action = blind.vdm,
                 action_gain,
+                val_sampled_mse = sampled?,
+                val_sampled_mse_no_action = sampled_blind?,
                 "validation"
             );
         }
@@ -394,6 +399,29 @@ fn validate<B: AutodiffBackend>(
         sum.align += l.align * w;
     }
     Ok(sum)
+}
+
+/// Validation clips sampled by the EMA model (up to 8; DPM-Solver++ at 10 steps, fixed noise),
+/// with every modality present (`sensors`) or every one masked: the MSE of the predicted
+/// frames in [0, 1] pixel units, as the scorer reports it.
+fn sampled_mse<B: AutodiffBackend>(
+    trainer: &Trainer<B>,
+    data: &ClipDataset,
+    idx: &[usize],
+    sensors: bool,
+    device: &B::Device,
+) -> Result<f32> {
+    let cfg = &trainer.model.config;
+    let clips = idx.iter().take(8).map(|&i| data.read_normalized(i)).collect::<Result<Vec<_>, _>>()?;
+    let present = vec![vec![sensors; cfg.modalities.len()]; clips.len()];
+    let b = batch::<B::InnerBackend>(&clips, cfg, &present, device);
+    let mut sim = trainer.ema.clone();
+    sim.config = cfg.clone();
+    let sampler = SamplerConfig { kind: SamplerKind::DpmSolver2M, steps: 10, eta: 0.0 };
+    let pred = sim.predict(&b, &trainer.schedule, sampler, &mut Noise::new(11));
+    let (h, t) = (cfg.history, cfg.history + cfg.horizon);
+    let truth = b.frames.slice(s![.., h..t, .., .., ..]);
+    Ok(((pred - truth) / 2.0).square().mean().into_scalar().elem::<f32>())
 }
 
 /// `samples/step_<n>.png`: the EMA model's prediction of `clip` with every modality present
