@@ -212,6 +212,9 @@ fn every_invalid_pipeline_is_rejected_with_key_line_and_expectation() {
     let err = refused(&s, &good.replace("restart = \"never\"", "restart = \"never\"\nmax_restarts = 5000"));
     assert!(err.contains("`service[1].max_restarts`: 5000 is out of range; expected 0 to 1000"), "{err}");
 
+    let err = refused(&s, &good.replace("kind = \"relay\"", "kind = \"relay\"\nnice = -5"));
+    assert!(err.contains("`service[1].nice`: -5 is out of range; expected 0 to 19"), "{err}");
+
     let err =
         refused(&s, &good.replace("kind = \"relay\"", "kind = \"relay\"\nbinary = \"/nonexistent/mmsim\""));
     assert!(
@@ -245,6 +248,29 @@ outputs = ["feature/emg"]
 
     let err = refused(&s, "[run]\nseed = \"zero\"\n");
     assert!(err.contains("line 2"), "a type error names its line: {err}");
+}
+
+/// The niceness of process `pid`, from `/proc/<pid>/stat` (field 19).
+fn niceness(pid: i32) -> i64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
+    // Fields after the command name, which is in parentheses and may hold spaces.
+    let rest = &stat[stat.rfind(')').unwrap() + 2..];
+    rest.split(' ').nth(16).unwrap().parse().unwrap()
+}
+
+#[test]
+fn a_service_runs_at_its_niceness() {
+    let s = Scratch::new();
+    let text = chain(300, 10, "never").replace("kind = \"relay\"", "kind = \"relay\"\nnice = 7");
+    let p = s.write("pipeline.toml", &text);
+    let mut up = s.up(&p, &[]);
+    let state = s.wait_state(Duration::from_secs(30), |st| {
+        pid_of(st, "relay").is_some() && pid_of(st, "sink").is_some()
+    });
+    assert_eq!(niceness(pid_of(&state, "relay").unwrap()), 7);
+    assert_eq!(niceness(pid_of(&state, "sink").unwrap()), 0, "the others keep the default");
+    let status = wait_child(&mut up, Duration::from_secs(60), || s.up_log());
+    assert!(status.success(), "{}", s.up_log());
 }
 
 #[test]

@@ -254,6 +254,19 @@ impl Supervisor {
         for (k, v) in &self.options.env {
             cmd.env(k, v);
         }
+        if config.nice > 0 {
+            let nice = config.nice;
+            // SAFETY: between fork and exec the child only makes the setpriority system call.
+            unsafe {
+                cmd.pre_exec(move || {
+                    if libc::setpriority(libc::PRIO_PROCESS, 0, nice) == 0 {
+                        Ok(())
+                    } else {
+                        Err(std::io::Error::last_os_error())
+                    }
+                });
+            }
+        }
         let child = cmd.spawn().map_err(|source| SupervisorError::Spawn {
             service: config.name.clone(),
             binary,

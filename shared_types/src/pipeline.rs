@@ -75,6 +75,10 @@ pub struct ServiceSection {
     pub max_restarts: u32,
     #[serde(default = "default_backoff_ms")]
     pub backoff_ms: u64,
+    /// Scheduling niceness of the process, 0 to 19. A compute-heavy service set above the
+    /// others yields the CPU at once to the light ones that hand clips on.
+    #[serde(default)]
+    pub nice: i32,
     /// Executable to start instead of the running `mmsim` (for example a CUDA build).
     pub binary: Option<PathBuf>,
     /// Encoder: the modality it serves.
@@ -281,6 +285,7 @@ pub struct ServiceConfig {
     pub restart: RestartPolicy,
     pub max_restarts: u32,
     pub backoff_ms: u64,
+    pub nice: i32,
     pub binary: Option<PathBuf>,
     pub modality: Option<Modality>,
     pub checkpoint: Option<PathBuf>,
@@ -549,6 +554,7 @@ fn check(raw: &PipelineFile, p: &mut Problems) -> Pipeline {
         }
         range_check(p, &at("max_restarts"), s.max_restarts, 0, 1000);
         range_check(p, &at("backoff_ms"), s.backoff_ms, 1, 600_000);
+        range_check(p, &at("nice"), s.nice, 0, 19);
 
         for (j, t) in s.inputs.iter().chain(&s.outputs).enumerate() {
             let (key, idx) = if j < s.inputs.len() { ("inputs", j) } else { ("outputs", j - s.inputs.len()) };
@@ -714,6 +720,7 @@ fn check(raw: &PipelineFile, p: &mut Problems) -> Pipeline {
             restart: restart.unwrap_or(RestartPolicy::OnFailure),
             max_restarts: s.max_restarts,
             backoff_ms: s.backoff_ms,
+            nice: s.nice,
             binary: s.binary.clone(),
             modality,
             checkpoint: s.checkpoint.clone(),
