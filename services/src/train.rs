@@ -24,6 +24,7 @@ use model::checkpoint::{self, Part};
 use model::config::SimulatorConfig;
 use model::diffusion::{Noise, SamplerConfig};
 use model::frame_encoder::{FrameEncoder, LatentSpread, latent_spread};
+use model::metrics;
 use model::parallel::DataParallel;
 use model::simulator::Simulator;
 use model::training::{OptimConfig, StepLosses, Trainer};
@@ -248,6 +249,8 @@ fn train<B: AutodiffBackend>(job: TrainJob, devices: Vec<B::Device>) -> Result<V
         bail!("`{}` has no training clips", job.data.display());
     }
     let val_idx: Vec<usize> = data.indices(Some(Split::Val)).into_iter().take(job.file.val_clips).collect();
+    // Read once: every validation scores the same clips.
+    let val_clips = val_idx.iter().map(|&i| data.read_normalized(i)).collect::<Result<Vec<_>, _>>()?;
     std::fs::create_dir_all(job.out.join(TRAIN_DIR))?;
 
     let mut sim: Simulator<B> = cfg.init(&device);
@@ -336,8 +339,7 @@ fn train<B: AutodiffBackend>(job: TrainJob, devices: Vec<B::Device>) -> Result<V
         }
         let last = trainer.step == job.file.steps;
         if !val_idx.is_empty() && (trainer.step % job.file.validate_every == 0 || last) {
-            let [v, blind] =
-                [true, false].map(|sensors| validate(&trainer, &data, &val_idx, sensors, &device));
+            let [v, blind] = [true, false].map(|sensors| validate(&trainer, &val_clips, sensors, &device));
             let (v, blind) = (v?, blind?);
             for (split, l) in [("val", &v), ("val_no_action", &blind)] {
                 writeln!(
@@ -350,7 +352,7 @@ fn train<B: AutodiffBackend>(job: TrainJob, devices: Vec<B::Device>) -> Result<V
             let action_gain = 1.0 - v.vdm / blind.vdm.max(f32::MIN_POSITIVE);
             // What a user sees: sampled clips, which a small denoising gain need not improve.
             let [sampled, sampled_blind] =
-                [true, false].map(|sensors| sampled_mse(&trainer, &data, &val_idx, sensors, &device));
+                [true, false].map(|sensors| sampled_mse(&trainer, &val_clips, sensors, &device));
             tracing::info!(
                 step = trainer.step,
                 val_loss = v.total,
@@ -377,21 +379,19 @@ fn train<B: AutodiffBackend>(job: TrainJob, devices: Vec<B::Device>) -> Result<V
 /// modality present (`sensors`) or every one masked (the no-action baseline).
 fn validate<B: AutodiffBackend>(
     trainer: &Trainer<B>,
-    data: &ClipDataset,
-    idx: &[usize],
+    clips: &[Clip],
     sensors: bool,
     device: &B::Device,
 ) -> Result<StepLosses> {
     let cfg = &trainer.model.config;
     let mut sum = StepLosses::default();
-    for (k, chunk) in idx.chunks(4).enumerate() {
-        let clips = chunk.iter().map(|&i| data.read_normalized(i)).collect::<Result<Vec<_>, _>>()?;
-        let present = vec![vec![sensors; cfg.modalities.len()]; clips.len()];
-        let b = batch::<B::InnerBackend>(&clips, cfg, &present, device);
+    for (k, chunk) in clips.chunks(4).enumerate() {
+        let present = vec![vec![sensors; cfg.modalities.len()]; chunk.len()];
+        let b = batch::<B::InnerBackend>(chunk, cfg, &present, device);
         let ts: Vec<i64> =
-            (0..clips.len()).map(|i| ((k * 4 + i) * 97 % trainer.schedule.len()) as i64).collect();
+            (0..chunk.len()).map(|i| ((k * 4 + i) * 97 % trainer.schedule.len()) as i64).collect();
         let l = trainer.evaluate(&b, &ts, 1234 + k as u64);
-        let w = clips.len() as f32 / idx.len() as f32;
+        let w = chunk.len() as f32 / clips.len() as f32;
         sum.total += l.total * w;
         sum.vdm += l.vdm * w;
         sum.ssl += l.ssl * w;
@@ -403,25 +403,35 @@ fn validate<B: AutodiffBackend>(
 
 /// Validation clips sampled by the EMA model (up to 8; DPM-Solver++ at 10 steps, fixed noise),
 /// with every modality present (`sensors`) or every one masked: the MSE of the predicted
-/// frames in [0, 1] pixel units, as the scorer reports it.
+/// frames as 8-bit pixels, computed as the scorer computes it.
 fn sampled_mse<B: AutodiffBackend>(
     trainer: &Trainer<B>,
-    data: &ClipDataset,
-    idx: &[usize],
+    clips: &[Clip],
     sensors: bool,
     device: &B::Device,
-) -> Result<f32> {
-    let cfg = &trainer.model.config;
-    let clips = idx.iter().take(8).map(|&i| data.read_normalized(i)).collect::<Result<Vec<_>, _>>()?;
+) -> Result<f64> {
+    let sim = ema_model(trainer);
+    let cfg = &sim.config;
+    let clips = &clips[..clips.len().min(8)];
     let present = vec![vec![sensors; cfg.modalities.len()]; clips.len()];
-    let b = batch::<B::InnerBackend>(&clips, cfg, &present, device);
-    let mut sim = trainer.ema.clone();
-    sim.config = cfg.clone();
+    let b = batch::<B::InnerBackend>(clips, cfg, &present, device);
     let sampler = SamplerConfig { kind: SamplerKind::DpmSolver2M, steps: 10, eta: 0.0 };
-    let pred = sim.predict(&b, &trainer.schedule, sampler, &mut Noise::new(11));
-    let (h, t) = (cfg.history, cfg.history + cfg.horizon);
-    let truth = b.frames.slice(s![.., h..t, .., .., ..]);
-    Ok(((pred - truth) / 2.0).square().mean().into_scalar().elem::<f32>())
+    let pred = pixels(sim.predict(&b, &trainer.schedule, sampler, &mut Noise::new(11)))?;
+    let target = b.frames.slice(s![.., cfg.history.., .., .., ..]);
+    Ok(metrics::mse(&metrics::to_unit(&pred), &metrics::to_unit(&pixels(target)?)))
+}
+
+/// The EMA weights with the run's configuration: what is saved, sampled and validated.
+fn ema_model<B: AutodiffBackend>(trainer: &Trainer<B>) -> Simulator<B::InnerBackend> {
+    let mut sim = trainer.ema.clone();
+    sim.config = trainer.model.config.clone();
+    sim
+}
+
+/// Frames in [-1, 1] as 8-bit pixels.
+fn pixels<Bk: Backend>(x: Tensor<Bk, 5>) -> Result<Vec<u8>> {
+    let v = x.into_data().convert::<f32>().to_vec::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    Ok(unit_to_pixels(&v))
 }
 
 /// `samples/step_<n>.png`: the EMA model's prediction of `clip` with every modality present
@@ -433,18 +443,13 @@ fn write_sample<B: AutodiffBackend>(
     out: &Path,
     device: &B::Device,
 ) -> Result<()> {
-    let mut sim = trainer.ema.clone();
-    sim.config = trainer.model.config.clone();
+    let sim = ema_model(trainer);
     let cfg = &sim.config;
     let (h, t, size) = (cfg.history, cfg.history + cfg.horizon, cfg.image_size);
     let present = vec![vec![true; cfg.modalities.len()]];
     let b = batch::<B::InnerBackend>(&[data.read_normalized(clip)?], cfg, &present, device);
     let sampler = SamplerConfig { kind: SamplerKind::DpmSolver2M, steps: 20, eta: 0.0 };
     let pred = sim.predict(&b, &trainer.schedule, sampler, &mut Noise::new(7));
-    let pixels = |x: Tensor<B::InnerBackend, 5>| -> Result<Vec<u8>> {
-        let v = x.into_data().convert::<f32>().to_vec::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        Ok(unit_to_pixels(&v))
-    };
     let context = pixels(b.frames.clone().slice(s![.., 0..h, .., .., ..]))?;
     let truth = pixels(b.frames.slice(s![.., h..t, .., .., ..]))?;
     let pred = pixels(pred)?;
@@ -457,9 +462,7 @@ fn write_sample<B: AutodiffBackend>(
 }
 
 fn save<B: AutodiffBackend>(trainer: &Trainer<B>, out: &Path) -> Result<()> {
-    let mut ema = trainer.ema.clone();
-    ema.config = trainer.model.config.clone();
-    ema.save(out)?;
+    ema_model(trainer).save(out)?;
     let online = trainer.model.valid();
     online.save(&out.join(TRAIN_DIR))?;
     let recorder = NamedMpkFileRecorder::<FullPrecisionSettings>::new();
