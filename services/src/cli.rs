@@ -169,6 +169,8 @@ pub enum BenchCommand {
     Transport(BenchTransportArgs),
     /// Time per denoising step, per sampled clip and per training step on a device
     Model(BenchModelArgs),
+    /// The UNet's heavy operations one at a time (matmul, 3x3 convolution, group norm, attention)
+    Ops(BenchOpsArgs),
     /// Per-stage and end-to-end latency of the running process set, and its own overhead
     Pipeline(BenchPipelineArgs),
     /// The receiving side of `bench transport` (started by it)
@@ -429,6 +431,18 @@ pub struct QuickstartArgs {
 }
 
 #[derive(Debug, Args)]
+pub struct BenchOpsArgs {
+    /// `cpu`, `cuda` or `cuda:N`
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    #[arg(long, default_value_t = 10)]
+    pub repeats: usize,
+    /// Print JSON
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
 pub struct BenchModelArgs {
     /// `tiny`, `small` or `paper`
     #[arg(long, default_value = "small")]
@@ -442,7 +456,7 @@ pub struct BenchModelArgs {
     /// Batch of the training step, 0 to skip (default: 18 on a GPU, 4 on the CPU)
     #[arg(long)]
     pub train_batch: Option<usize>,
-    /// Sampler steps of the clip latencies
+    /// Sampler steps of the clip latencies (0: no clip)
     #[arg(long, value_delimiter = ',', default_value = "10,20,50")]
     pub clip_steps: Vec<usize>,
     /// `native` or `gemm` convolutions (default: the device's fast choice)

@@ -1,6 +1,7 @@
 //! `mmsim bench`: measurements, printed as Markdown tables or JSON.
 
 pub mod model;
+pub mod ops;
 pub mod pipeline;
 pub mod transport;
 
@@ -8,8 +9,8 @@ use std::process::ExitCode;
 
 use anyhow::{Result, anyhow};
 
-use crate::backend::{DeviceSpec, dispatch_autodiff, fast_settings};
-use crate::cli::BenchModelArgs;
+use crate::backend::{DeviceSpec, dispatch, dispatch_autodiff, fast_settings};
+use crate::cli::{BenchModelArgs, BenchOpsArgs};
 
 pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
     let device: DeviceSpec = args.device.parse().map_err(|e: String| anyhow!(e))?;
@@ -44,6 +45,21 @@ pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
                 "| {} | {} | {:?} | {:?} | {} | {} | {:.2} | {tf} |",
                 r.preset, r.device, r.conv, r.compute, r.what, r.batch, r.ms
             );
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+pub fn run_ops(args: BenchOpsArgs) -> Result<ExitCode> {
+    let device: DeviceSpec = args.device.parse().map_err(|e: String| anyhow!(e))?;
+    let rows = dispatch(device, ops::OpsBench { repeats: args.repeats.max(1) })?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+    } else {
+        println!("| op | shape | variant | median ms | TFLOP/s |");
+        println!("|---|---|---|---|---|");
+        for r in &rows {
+            println!("| {} | {} | {} | {:.3} | {:.2} |", r.op, r.shape, r.variant, r.ms, r.tflops);
         }
     }
     Ok(ExitCode::SUCCESS)

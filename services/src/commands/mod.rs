@@ -39,6 +39,7 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
         Command::Bench(BenchCommand::Transport(args)) => crate::bench::transport::run(args),
         Command::Bench(BenchCommand::TransportPeer(args)) => crate::bench::transport::peer(args),
         Command::Bench(BenchCommand::Model(args)) => crate::bench::run_model(args),
+        Command::Bench(BenchCommand::Ops(args)) => crate::bench::run_ops(args),
         Command::Bench(BenchCommand::Pipeline(args)) => crate::bench::pipeline::run(args),
     }
 }
