@@ -15,6 +15,8 @@ for l in sys.stdin:
     m=json.loads(l)
     if m.get("reason")=="compiler-artifact" and m.get("executable") and m["target"]["name"]=="model": print(m["executable"])' > target/cuda/model-tests.txt
 fi
+# Keep the kernel cache a device call brought back (gpu-bench.sh restores it there).
+[[ -f gpu-bin/cubecl-cache.tgz ]] && mv gpu-bin/cubecl-cache.tgz target/cuda/
 rm -rf gpu-bin && mkdir -p gpu-bin/lib
 cp target/cuda/release/mmsim gpu-bin/
 [[ -f target/cuda/model-tests.txt ]] && cp "$(cat target/cuda/model-tests.txt)" gpu-bin/model-tests
@@ -26,4 +28,5 @@ strip gpu-bin/mmsim
 [[ -f gpu-bin/model-tests ]] && strip gpu-bin/model-tests
 # One archive: the device call's carry takes at most 64 MiB, and the raw folder is larger.
 tar czf gpu-bundle.tgz -C gpu-bin . && rm -rf gpu-bin && mkdir gpu-bin && mv gpu-bundle.tgz gpu-bin/bundle.tgz
+[[ -f target/cuda/cubecl-cache.tgz ]] && mv target/cuda/cubecl-cache.tgz gpu-bin/
 du -sh gpu-bin/bundle.tgz

@@ -4,24 +4,54 @@
 #   usage: scripts/gpu-bench.sh STEP...   (steps below; each has its own time limit)
 set -uo pipefail
 cd "$(dirname "$0")/.."
-OUT="${OUT:-/tmp/gpu-out}"; mkdir -p "$OUT"
+# The device tool brings back at most 8 files from $OUT: everything is written to $W and packed
+# into $OUT/results.tgz after each step (so a call cut short still returns what it measured).
+OUT="${OUT:-/tmp/gpu-out}"; W=/tmp/gpu-work; mkdir -p "$OUT" $W
 # build-gpu.sh packs the binary and its libraries into one archive (the carry limit is 64 MiB).
 G=/tmp/mmsim-gpu; mkdir -p $G && tar -xzf "${BUNDLE:-gpu-bin/bundle.tgz}" -C $G || exit 1
+# burn-cuda compiles each kernel through NVRTC and autotunes matmuls on first use. Keep both
+# caches in one folder, restored from a previous call's $OUT/cubecl-cache.tgz when carried in
+# gpu-bin/, and log every compilation (cubecl reads cubecl.toml from the working directory).
+C=/tmp/cubecl-cache; mkdir -p $C
+# (Only into an empty folder: a warm machine keeps its newer cache, and the caches are append logs.)
+[[ -f gpu-bin/cubecl-cache.tgz && -z "$(ls -A $C)" ]] && tar -xzf gpu-bin/cubecl-cache.tgz -C $C && echo "cache restored: $(du -sh $C | cut -f1)"
+cat > cubecl.toml <<TOML
+[compilation]
+cache = { file = "$C" }
+[compilation.logger]
+level = "basic"
+file = "$W/compile.log"
+[autotune]
+level = "${AUTOTUNE:-balanced}"
+cache = { file = "$C" }
+[autotune.logger]
+level = "minimal"
+file = "$W/autotune.log"
+TOML
+# PROFILE=1: a per-kernel time summary at every device sync (each kernel is timed on its own).
+[[ -n "${PROFILE:-}" ]] && printf '[profiling.logger]\nlevel = "basic"\nfile = "%s"\n' "$W/profile.log" >> cubecl.toml
 export LD_LIBRARY_PATH="$G/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
 # services=info logs every measurement as it is made, so a crash keeps the earlier ones.
 export RUST_LOG="${RUST_LOG:-warn,services=info}" PYTHONUNBUFFERED=1
 B=$G/mmsim
 FLOPS=$($B model-info --preset paper | awk '/FLOPs per denoising step/{print $(NF-1)*1e9}')
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/card.txt"
-python3 -c 'import torch; print("torch", torch.__version__)' | tee -a "$OUT/card.txt"
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$W/card.txt"
+python3 -c 'import torch; print("torch", torch.__version__)' | tee -a "$W/card.txt"
+pack() {
+  tar -czf "$OUT/results.tgz" -C $W . 2>/dev/null
+  tar -czf "$OUT/cubecl-cache.tgz" -C $C . 2>/dev/null
+}
 step() { # name, seconds, command...
   local name=$1 limit=$2; shift 2
-  echo "== $name"; local t0=$SECONDS
-  timeout "$limit" "$@" > "$OUT/$name.json" 2> "$OUT/$name.log"; local rc=$?
-  echo "   rc=$rc in $((SECONDS - t0)) s"; tail -n 3 "$OUT/$name.log"
+  echo "== $name"; local t0=$SECONDS k0; k0=$(wc -l < $W/compile.log 2>/dev/null || echo 0)
+  timeout "$limit" "$@" > "$W/$name.json" 2> "$W/$name.log"; local rc=$?
+  echo "   rc=$rc in $((SECONDS - t0)) s, kernels compiled: $(( $(wc -l < $W/compile.log 2>/dev/null || echo 0) - k0 ))"
+  grep -v '^\s*$' "$W/$name.log" | tail -n 4; pack
 }
 for what in "$@"; do
   case $what in
+    ops) step burn-ops 120 $B bench ops --device cuda --json --repeats 10
+      step torch-ops 60 python3 bench/ops_torch.py --repeats 10 ;;
     tests) step model-tests 300 $G/model-tests --test-threads 1 on_cuda ;;
     tiny) step burn-tiny 90 $B bench model --preset tiny --device cuda --json --repeats 5 ;;
     paper) step burn-paper-gemm-bf16 240 $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1,16 --train-batch 0 --repeats 5 ;;
@@ -29,23 +59,25 @@ for what in "$@"; do
     train8) step burn-paper-train8 200 $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1 --clip-steps 10 --train-batch 8 --repeats 3 ;;
     train-run) # issue 6: a short real training run of the paper preset; samples and loss curve come back.
       step train-run 560 $B quickstart --preset paper --device cuda --config configs/paper-gpu-short.toml --data /tmp/synth --runs /tmp/runs
-      mkdir -p "$OUT/train-run" && cp -r /tmp/runs/paper/loss.csv /tmp/runs/paper/loss.png /tmp/runs/paper/samples "$OUT/train-run/" ;;
+      mkdir -p "$W/train-run" && cp -r /tmp/runs/paper/loss.csv /tmp/runs/paper/loss.png /tmp/runs/paper/samples "$W/train-run/"; pack ;;
     # Short variants for a call with little device time left.
-    paper-quick) step burn-paper-quick 130 $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1,16 --clip-steps 20 --train-batch 0 --repeats 3 ;;
+    paper-quick) step burn-paper-quick 240 $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1,16 --clip-steps 20 --train-batch 0 --repeats 3 ;;
+    paper-b1) step burn-paper-b1 ${LIMIT:-400} $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1 --clip-steps 20 --train-batch 0 --repeats 3 ;;
+    profile-b1) step burn-paper-profile ${LIMIT:-200} $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1 --clip-steps 0 --train-batch 0 --repeats 2 ;;
     torch-quick) step torch-paper-quick 70 python3 bench/unet_torch.py model/presets/paper.json --flops "$FLOPS" --clip-steps 20 --train-batch 0 --repeats 5 ;;
-    tests-quick) step model-tests 40 $G/model-tests --test-threads 1 bf16_compute_on_cuda ;;
+    tests-quick) step model-tests 60 $G/model-tests --test-threads 1 bf16_compute_on_cuda ;;
     native) step burn-paper-native-bf16 200 $B bench model --preset paper --device cuda --json --conv native --compute bf16 --batch 1,16 --clip-steps 20 --train-batch 0 --repeats 5 ;;
     f32) step burn-paper-gemm-f32 200 $B bench model --preset paper --device cuda --json --conv gemm --compute f32 --batch 1,16 --clip-steps 20 --train-batch 0 --repeats 5 ;;
     torch) step torch-paper 150 python3 bench/unet_torch.py model/presets/paper.json --flops "$FLOPS" ;;
     torch-compile) step torch-paper-compiled 400 python3 bench/unet_torch.py model/presets/paper.json --flops "$FLOPS" --compile --only-compiled ;;
     lpips-fixture)
       python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .whl/*.whl
-      step lpips-fixture 60 env PYTHONPATH=/tmp/site python3 tests/py/make_lpips_fixture.py "$OUT/lpips_golden.json" ;;
+      step lpips-fixture 60 env PYTHONPATH=/tmp/site python3 tests/py/make_lpips_fixture.py "$W/lpips_golden.json" ;;
     *) echo "unknown step $what" ;;
   esac
 done
 echo "== summary"
-python3 - "$OUT" <<'PY'
+python3 - "$W" <<'PY'
 import json, pathlib, sys
 for f in sorted(pathlib.Path(sys.argv[1]).glob("*.json")):
     txt = f.read_text().strip()
@@ -53,5 +85,6 @@ for f in sorted(pathlib.Path(sys.argv[1]).glob("*.json")):
     try: rows = json.loads(txt) if txt.startswith("[") else [json.loads(l) for l in txt.splitlines() if l.startswith("{")]
     except Exception as e: print(f.name, "unparsed", e); continue
     for r in rows:
-        if "ms" in r: print(f"{f.stem:28} {r.get('what',''):12} b{r.get('batch','')}  {r['ms']:9.2f} ms  {r.get('tflops') or 0:7.2f} TFLOP/s  {r.get('impl', r.get('conv',''))} {r.get('compute','')}")
+        if "op" in r: print(f"{f.stem:12} {r['op']:10} {r['shape']:24} {r['variant']:18} {r['ms']:9.3f} ms {r['tflops']:8.2f}")
+        elif "ms" in r: print(f"{f.stem:28} {r.get('what',''):12} b{r.get('batch','')}  {r['ms']:9.2f} ms  {r.get('tflops') or 0:7.2f} TFLOP/s  {r.get('impl', r.get('conv',''))} {r.get('compute','')}")
 PY

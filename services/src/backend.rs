@@ -67,11 +67,37 @@ pub trait OnAutodiffDevices {
 #[error("device `{0}` needs a build with `--features cuda`; this `mmsim` was built for the CPU only")]
 pub struct NoCuda(pub DeviceSpec);
 
+/// burn-cuda compiles each kernel through NVRTC on first use, and autotune compiles every
+/// candidate of each new problem: the `paper` model needs about 700 kernels, some 20 minutes of
+/// compilation. CubeCL keeps autotune results on disk but compiled kernels only when told to:
+/// unless a `cubecl.toml` says otherwise, mmsim keeps them in `$XDG_CACHE_HOME/mmsim/kernels`
+/// (or `~/.cache/mmsim/kernels`), so that the cost is paid once per machine.
+#[cfg(feature = "cuda")]
+fn cuda_device(n: usize) -> burn::backend::cuda::CudaDevice {
+    use burn::cubecl::config::{CubeClRuntimeConfig, RuntimeConfig, cache::CacheConfig};
+    static CONFIGURED: std::sync::Once = std::sync::Once::new();
+    CONFIGURED.call_once(|| {
+        let mut config = CubeClRuntimeConfig::from_current_dir().override_from_env();
+        if config.compilation.cache.is_none() {
+            let base = std::env::var_os("XDG_CACHE_HOME")
+                .map(std::path::PathBuf::from)
+                .or_else(|| std::env::var_os("HOME").map(|h| std::path::PathBuf::from(h).join(".cache")));
+            if let Some(base) = base {
+                let dir = base.join("mmsim").join("kernels");
+                tracing::info!(dir = %dir.display(), "compiled GPU kernels are cached");
+                config.compilation.cache = Some(CacheConfig::File(dir));
+            }
+        }
+        CubeClRuntimeConfig::set(config);
+    });
+    burn::backend::cuda::CudaDevice::new(n)
+}
+
 pub fn dispatch<W: OnBackend>(spec: DeviceSpec, work: W) -> Result<W::Output, NoCuda> {
     match spec {
         DeviceSpec::Cpu => Ok(work.run::<Cpu>(Default::default())),
         #[cfg(feature = "cuda")]
-        DeviceSpec::Cuda(n) => Ok(work.run::<Gpu>(burn::backend::cuda::CudaDevice::new(n))),
+        DeviceSpec::Cuda(n) => Ok(work.run::<Gpu>(cuda_device(n))),
         #[cfg(not(feature = "cuda"))]
         DeviceSpec::Cuda(_) => Err(NoCuda(spec)),
     }
@@ -81,7 +107,7 @@ pub fn dispatch_autodiff<W: OnAutodiff>(spec: DeviceSpec, work: W) -> Result<W::
     match spec {
         DeviceSpec::Cpu => Ok(work.run::<Autodiff<Cpu>>(Default::default())),
         #[cfg(feature = "cuda")]
-        DeviceSpec::Cuda(n) => Ok(work.run::<Autodiff<Gpu>>(burn::backend::cuda::CudaDevice::new(n))),
+        DeviceSpec::Cuda(n) => Ok(work.run::<Autodiff<Gpu>>(cuda_device(n))),
         #[cfg(not(feature = "cuda"))]
         DeviceSpec::Cuda(_) => Err(NoCuda(spec)),
     }
@@ -111,8 +137,7 @@ pub fn dispatch_autodiff_devices<W: OnAutodiffDevices>(
             seen.sort_unstable();
             seen.dedup();
             anyhow::ensure!(seen.len() == n, "the devices {specs:?} name one GPU twice");
-            Ok(work
-                .run::<Autodiff<Gpu>>(cuda.into_iter().map(burn::backend::cuda::CudaDevice::new).collect()))
+            Ok(work.run::<Autodiff<Gpu>>(cuda.into_iter().map(cuda_device).collect()))
         }
         #[cfg(not(feature = "cuda"))]
         (c, n) if c == n => Err(NoCuda(specs[0]).into()),

@@ -55,8 +55,11 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 /// Times `f` (after a warm-up call), waiting for the device after each call.
 fn time<B: Backend>(device: &B::Device, repeats: usize, mut f: impl FnMut()) -> f64 {
+    // On a GPU the first call compiles and autotunes its kernels: say how long that took.
+    let t = Instant::now();
     f();
     let _ = B::sync(device);
+    tracing::info!(seconds = t.elapsed().as_secs_f64(), "warm-up call");
     median(
         (0..repeats)
             .map(|_| {
@@ -103,7 +106,7 @@ impl OnAutodiff for ModelBench {
         }
         // One clip, end to end through the model (encoders, fusion, sampling), batch 1.
         let batch = Batch::<Inner<AB>>::random(&cfg, 1, &device);
-        for &steps in &self.clip_steps {
+        for &steps in self.clip_steps.iter().filter(|&&s| s > 0) {
             let sampler = SamplerConfig { kind: SamplerKind::DpmSolver2M, steps, eta: 0.0 };
             let ms = time::<Inner<AB>>(&device, self.repeats.min(5), || {
                 let _ = sim.predict(&batch, &schedule, sampler, &mut Noise::new(3));
