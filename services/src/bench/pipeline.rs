@@ -90,6 +90,12 @@ pub fn run(args: BenchPipelineArgs) -> Result<ExitCode> {
         }
         push("end_to_end", clips.iter().map(|l| l.end_to_end_ms).collect());
         push("overhead", clips.iter().map(|l| l.overhead_ms).collect());
+        for hop in clips[0].hops_ms.keys() {
+            push(
+                &format!("hop {hop}"),
+                clips.iter().map(|l| l.hops_ms.get(hop).copied().unwrap_or(0.0)).collect(),
+            );
+        }
     }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&rows)?);

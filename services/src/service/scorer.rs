@@ -22,6 +22,10 @@ pub struct Latency {
     pub end_to_end_ms: f64,
     /// End to end minus the stages' own work: transport, queueing, waiting.
     pub overhead_ms: f64,
+    /// Where the overhead sits: from one stage's end to the next one's start (`encoder` is the
+    /// last encoder to start and to finish, so a core shared by encoders shows up here).
+    #[serde(default)]
+    pub hops_ms: BTreeMap<String, f64>,
 }
 
 /// One clip's scores as the scorer publishes them.
@@ -50,6 +54,20 @@ pub fn latency(h: &TensorHeader, scored_ns: u64) -> Latency {
             l.stages_ms.insert(s.name().to_string(), ms);
             work += ms;
         }
+    }
+    let mut last: Option<(Stage, u64)> = None;
+    for s in Stage::ALL {
+        let (a, b) = (h.started_ns[s as usize], h.finished_ns[s as usize]);
+        if a == 0 {
+            continue;
+        }
+        if let Some((prev, end)) = last {
+            l.hops_ms.insert(format!("{}→{}", prev.name(), s.name()), a.saturating_sub(end) as f64 / 1e6);
+        }
+        last = Some((s, b));
+    }
+    if let Some((prev, end)) = last {
+        l.hops_ms.insert(format!("{}→scored", prev.name()), scored_ns.saturating_sub(end) as f64 / 1e6);
     }
     let start = h.started_ns[Stage::Ingest as usize];
     if start > 0 {
@@ -203,5 +221,31 @@ impl Handler for Scorer<'_> {
         }
         self.drain(outputs)?;
         Ok(if self.ended { Flow::Stop } else { Flow::Continue })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn latency_splits_a_clip_into_stage_work_and_the_hops_between() {
+        let mut h = TensorHeader::new(0, DType::U8, &[1]);
+        let ms = 1_000_000;
+        // ingest 1-2 ms, encoder 3-5, fusion 5-6, sampler 8-20, scored at 21 (no scorer stamp).
+        for (stage, a, b) in [(Stage::Ingest, 1, 2), (Stage::Encoder, 3, 5), (Stage::Fusion, 5, 6), (Stage::Sampler, 8, 20)] {
+            h.stamp_started(stage, a * ms);
+            h.stamp_finished(stage, b * ms);
+        }
+        let l = latency(&h, 21 * ms);
+        assert_eq!(l.end_to_end_ms, 20.0);
+        assert_eq!(l.overhead_ms, 20.0 - (1.0 + 2.0 + 1.0 + 12.0));
+        let hops: Vec<(&str, f64)> = l.hops_ms.iter().map(|(k, v)| (k.as_str(), *v)).collect();
+        assert_eq!(
+            hops,
+            [("encoder→fusion", 0.0), ("fusion→sampler", 2.0), ("ingest→encoder", 1.0), ("sampler→scored", 1.0)]
+        );
+        // The hops add up to the overhead when the stages run one after another.
+        assert_eq!(l.hops_ms.values().sum::<f64>(), l.overhead_ms);
     }
 }
