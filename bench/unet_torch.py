@@ -11,6 +11,7 @@ usage: python3 bench/unet_torch.py model/presets/paper.json [--batch 1,16] [--tr
 import argparse
 import json
 import math
+import sys
 import time
 
 import torch
@@ -231,6 +232,7 @@ def main():
     p.add_argument("--only-compiled", action="store_true", help="with --compile, skip the eager runs")
     p.add_argument("--mode", default="reduce-overhead", help="torch.compile mode (reduce-overhead uses CUDA graphs)")
     p.add_argument("--flops", type=float, default=None, help="FLOPs of one batch-1 step (from mmsim model-info)")
+    p.add_argument("--profile", action="store_true", help="print the CUDA kernels of one batch-1 step by total time (stderr), then exit")
     a = p.parse_args()
     preset = json.load(open(a.preset))
     cfg = preset["unet"]
@@ -252,6 +254,21 @@ def main():
         tf = a.flops * flops_mult / (ms / 1e3) / 1e12 if a.flops else None
         print(json.dumps({"preset": preset["preset"], "device": torch.cuda.get_device_name(), "what": what, "impl": label, "batch": batch, "ms": ms, "tflops": tf}), flush=True)
 
+    if a.profile:
+        # The counterpart of CubeCL's per-kernel summary (`PROFILE=1 scripts/gpu-bench.sh profile-b1`).
+        net.eval()
+        x = inputs(1)
+        with torch.no_grad(), torch.autocast("cuda", dtype=torch.bfloat16):
+            bench(lambda: net(*x), 3)
+            with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CUDA]) as prof:
+                net(*x)
+                torch.cuda.synchronize()
+        try:
+            table = prof.key_averages().table(sort_by="device_time_total", row_limit=30)
+        except (AttributeError, KeyError):  # torch before the rename
+            table = prof.key_averages().table(sort_by="cuda_time_total", row_limit=30)
+        print(table, file=sys.stderr)
+        return
     models = [] if a.compile and a.only_compiled else [("torch eager bf16", net)]
     if a.compile:
         models.append((f"torch.compile {a.mode} bf16", torch.compile(net, mode=a.mode)))
