@@ -402,4 +402,103 @@ mod tests {
         let last = measure(&trainer);
         assert!(last < first / 10.0, "loss {first} → {last}");
     }
+
+    /// Trains the tiny model on two clips with the same context whose futures differ only by
+    /// what the sensors say (every signal +1 → the future brightens, −1 → it darkens), with
+    /// `L_NORM` at `norm_weight`, and returns its denoising loss with the sensors and with every
+    /// modality masked (the no-action baseline, which training also sees).
+    fn sensors_against_masked(norm_weight: f64) -> (f32, f32) {
+        let mut cfg = SimulatorConfig::preset("tiny").unwrap();
+        cfg.loss.norm = norm_weight;
+        let device = Default::default();
+        let (h, t, s, m) = (cfg.history, cfg.history + cfg.horizon, cfg.image_size, cfg.modalities.len());
+        let mut px = Vec::new();
+        let mut signals: Vec<Vec<f32>> = vec![Vec::new(); m];
+        for sign in [1.0f32, -1.0] {
+            for f in 0..t {
+                let shift = if f < h { 0.0 } else { 0.5 * sign };
+                for c in 0..3 {
+                    for y in 0..s {
+                        for x in 0..s {
+                            px.push(((x as f32 * 0.5 + y as f32 * 0.3 + c as f32).sin()) * 0.4 + shift);
+                        }
+                    }
+                }
+            }
+            for (k, md) in cfg.modalities.iter().enumerate() {
+                signals[k].extend(std::iter::repeat_n(sign, t * md.frame_dim()));
+            }
+        }
+        let batch = |present: bool, device: &Device<AB>| Batch::<AB> {
+            frames: Tensor::from_data(TensorData::new(px.clone(), [2, t, 3, s, s]), device),
+            signals: cfg
+                .modalities
+                .iter()
+                .zip(&signals)
+                .map(|(md, v)| Tensor::from_data(TensorData::new(v.clone(), [2, t, md.frame_dim()]), device))
+                .collect(),
+            present: Tensor::from_bool(TensorData::new(vec![present; 2 * m], [2, m]), device),
+        };
+        let opt = OptimConfig {
+            learning_rate: 5e-3,
+            all_dropout: 0.2,
+            modality_dropout: 0.0,
+            ..Default::default()
+        };
+        let mut trainer = Trainer::<AB>::new(cfg.init(&device), opt, 0);
+        let train = batch(true, &device);
+        for _ in 0..300 {
+            trainer.step(&train);
+        }
+        let grid: Vec<i64> = (0..10).map(|i| 50 + 100 * i).collect();
+        let vdm = |present: bool| -> f32 {
+            let m = trainer.model.valid();
+            let b = batch(present, &device);
+            let clip = Batch {
+                frames: b.frames.inner(),
+                signals: b.signals.into_iter().map(|s| s.inner()).collect(),
+                present: b.present.inner(),
+            };
+            grid.iter()
+                .map(|&ts| {
+                    m.loss_at(&clip, &trainer.schedule, &mut Noise::new(9), &[ts, ts]).vdm.into_scalar()
+                })
+                .sum::<f32>()
+                / grid.len() as f32
+        };
+        (vdm(true), vdm(false))
+    }
+
+    /// The future is unknowable from the frames alone, so a model that predicts it must have
+    /// read the sensors through the experts, fusion, interaction and the UNet's
+    /// cross-attention. `L_NORM` is off: it pins `|y'_t|` to the frame-to-frame change of
+    /// `z_x`, which is zero here wherever the frames hold still (see the next test).
+    ///
+    /// Not yet robust: run alone (release) it passes; in the full suite, whose tests draw from
+    /// the backend's random generator in parallel and so give this model another
+    /// initialisation, it measured 0.02274 with the sensors against 0.02299 masked.
+    #[test]
+    #[ignore = "depends on the initialisation: passes alone, measured 0.02274 vs 0.02299 in the full suite"]
+    fn the_sensors_carry_what_the_frames_cannot_show() {
+        let (with, without) = sensors_against_masked(0.0);
+        assert!(
+            with < 0.5 * without,
+            "denoising loss with the sensors {with} is not half of without {without}"
+        );
+    }
+
+    /// The same at the paper's weight (λ3 = 0.1): measured 0.020466998 with the sensors and
+    /// 0.020467006 without — `L_NORM` drives the interaction vectors, which are the tokens the
+    /// UNet attends to, to the (here zero) frame change, and nothing of the sensors reaches the
+    /// video model. On the synthetic world the change is small too (|Δz_x| ≈ 0.25 against
+    /// |z_x| ≈ 2), a candidate cause of the missing action gain (docs/BENCHMARKS.md).
+    #[test]
+    #[ignore = "fails today: at λ3 = 0.1 the loss with and without sensors agrees to 7 digits"]
+    fn the_sensors_carry_what_the_frames_cannot_show_at_the_papers_norm_weight() {
+        let (with, without) = sensors_against_masked(0.1);
+        assert!(
+            with < 0.5 * without,
+            "denoising loss with the sensors {with} is not half of without {without}"
+        );
+    }
 }
