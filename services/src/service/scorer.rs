@@ -233,7 +233,9 @@ mod tests {
         let mut h = TensorHeader::new(0, DType::U8, &[1]);
         let ms = 1_000_000;
         // ingest 1-2 ms, encoder 3-5, fusion 5-6, sampler 8-20, scored at 21 (no scorer stamp).
-        for (stage, a, b) in [(Stage::Ingest, 1, 2), (Stage::Encoder, 3, 5), (Stage::Fusion, 5, 6), (Stage::Sampler, 8, 20)] {
+        for (stage, a, b) in
+            [(Stage::Ingest, 1, 2), (Stage::Encoder, 3, 5), (Stage::Fusion, 5, 6), (Stage::Sampler, 8, 20)]
+        {
             h.stamp_started(stage, a * ms);
             h.stamp_finished(stage, b * ms);
         }
@@ -243,7 +245,12 @@ mod tests {
         let hops: Vec<(&str, f64)> = l.hops_ms.iter().map(|(k, v)| (k.as_str(), *v)).collect();
         assert_eq!(
             hops,
-            [("encoder→fusion", 0.0), ("fusion→sampler", 2.0), ("ingest→encoder", 1.0), ("sampler→scored", 1.0)]
+            [
+                ("encoder→fusion", 0.0),
+                ("fusion→sampler", 2.0),
+                ("ingest→encoder", 1.0),
+                ("sampler→scored", 1.0)
+            ]
         );
         // The hops add up to the overhead when the stages run one after another.
         assert_eq!(l.hops_ms.values().sum::<f64>(), l.overhead_ms);
