@@ -6,11 +6,41 @@ pub mod pipeline;
 pub mod transport;
 
 use std::process::ExitCode;
+use std::time::Instant;
 
 use anyhow::{Result, anyhow};
+use burn::tensor::backend::Backend;
 
 use crate::backend::{DeviceSpec, dispatch, dispatch_autodiff, fast_settings};
 use crate::cli::{BenchModelArgs, BenchOpsArgs};
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+/// Median milliseconds of `repeats` calls of `f` after a warm-up call, waiting for the device
+/// after each call; what a call returns is kept until the device has finished it.
+fn time<B: Backend, T>(device: &B::Device, repeats: usize, mut f: impl FnMut() -> T) -> f64 {
+    // On a GPU the first call compiles and autotunes its kernels: say how long that took.
+    let t = Instant::now();
+    let out = f();
+    let _ = B::sync(device);
+    drop(out);
+    tracing::info!(seconds = t.elapsed().as_secs_f64(), "warm-up call");
+    median(
+        (0..repeats)
+            .map(|_| {
+                let t = Instant::now();
+                let out = f();
+                let _ = B::sync(device);
+                let ms = t.elapsed().as_secs_f64() * 1e3;
+                drop(out);
+                ms
+            })
+            .collect(),
+    )
+}
 
 pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
     let device: DeviceSpec = args.device.parse().map_err(|e: String| anyhow!(e))?;

@@ -6,8 +6,6 @@
 //!   batch 1, fusion and encoders included;
 //! - `train`: one training step (forward, backward, Adam) at the training batch size.
 
-use std::time::Instant;
-
 use anyhow::Result;
 use burn::module::Module;
 use burn::prelude::*;
@@ -20,6 +18,7 @@ use model::training::{OptimConfig, Trainer};
 use serde::{Deserialize, Serialize};
 use shared_types::pipeline::SamplerKind;
 
+use super::time;
 use crate::backend::{DeviceSpec, OnAutodiff};
 
 /// One measurement.
@@ -48,30 +47,6 @@ pub struct ModelBench {
     pub repeats: usize,
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
-}
-
-/// Times `f` (after a warm-up call), waiting for the device after each call.
-fn time<B: Backend>(device: &B::Device, repeats: usize, mut f: impl FnMut()) -> f64 {
-    // On a GPU the first call compiles and autotunes its kernels: say how long that took.
-    let t = Instant::now();
-    f();
-    let _ = B::sync(device);
-    tracing::info!(seconds = t.elapsed().as_secs_f64(), "warm-up call");
-    median(
-        (0..repeats)
-            .map(|_| {
-                let t = Instant::now();
-                f();
-                let _ = B::sync(device);
-                t.elapsed().as_secs_f64() * 1e3
-            })
-            .collect(),
-    )
-}
-
 impl OnAutodiff for ModelBench {
     type Output = Result<Vec<Row>>;
 
@@ -98,7 +73,7 @@ impl OnAutodiff for ModelBench {
             let context = batch.frames.clone().slice(s![.., 0..h, .., .., ..]);
             let noisy = batch.frames.clone().slice(s![.., h..t, .., .., ..]);
             let tokens = Tensor::<Inner<AB>, 3>::zeros([b, cfg.condition_tokens(), cfg.feature_dim], &device);
-            let ms = time::<Inner<AB>>(&device, self.repeats, || {
+            let ms = time::<Inner<AB>, _>(&device, self.repeats, || {
                 let _ = sim.denoise(noisy.clone(), context.clone(), &vec![500; b], tokens.clone());
             });
             rows.push(row("denoise", b, ms, Some(cfg.unet.flops(b))));
@@ -108,7 +83,7 @@ impl OnAutodiff for ModelBench {
         let batch = Batch::<Inner<AB>>::random(&cfg, 1, &device);
         for &steps in self.clip_steps.iter().filter(|&&s| s > 0) {
             let sampler = SamplerConfig { kind: SamplerKind::DpmSolver2M, steps, eta: 0.0 };
-            let ms = time::<Inner<AB>>(&device, self.repeats.min(5), || {
+            let ms = time::<Inner<AB>, _>(&device, self.repeats.min(5), || {
                 let _ = sim.predict(&batch, &schedule, sampler, &mut Noise::new(3));
             });
             rows.push(row(&format!("clip@{steps}"), 1, ms, Some(cfg.unet.flops(1) * steps as u64)));
@@ -119,7 +94,7 @@ impl OnAutodiff for ModelBench {
             let model: Simulator<AB> = cfg.init(&device);
             let mut trainer = Trainer::<AB>::new(model, OptimConfig::default(), 0);
             let batch = Batch::<AB>::random(&cfg, self.train_batch, &device);
-            let ms = time::<AB>(&device, self.repeats.min(5), || {
+            let ms = time::<AB, _>(&device, self.repeats.min(5), || {
                 trainer.step(&batch);
             });
             // Forward, and backward at twice its cost.

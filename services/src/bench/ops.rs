@@ -2,13 +2,12 @@
 //! reference table (`bench/ops_torch.py` times the same ones in PyTorch), so that a slow model
 //! step can be traced to the op that makes it slow.
 
-use std::time::Instant;
-
 use burn::prelude::*;
 use burn::tensor::Distribution;
 use model::layers::{Compute, Conv2d, ConvMode, GroupNorm, attention};
 use serde::{Deserialize, Serialize};
 
+use super::time;
 use crate::backend::OnBackend;
 
 /// One measurement.
@@ -27,37 +26,16 @@ pub struct OpsBench {
     pub repeats: usize,
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
-}
-
 impl OnBackend for OpsBench {
     type Output = Vec<Row>;
 
     fn run<B: Backend>(self, device: B::Device) -> Vec<Row> {
+        let r = self.repeats;
         let mut rows = Vec::new();
-        let mut time =
-            |op: &str, shape: String, variant: String, flops: f64, f: &mut dyn FnMut() -> Tensor<B, 1>| {
-                let t = Instant::now();
-                let _ = f().into_data();
-                tracing::info!(op, variant, seconds = t.elapsed().as_secs_f64(), "warm-up call");
-                let ms = median(
-                    (0..self.repeats)
-                        .map(|_| {
-                            let t = Instant::now();
-                            let out = f();
-                            let _ = B::sync(&device);
-                            let ms = t.elapsed().as_secs_f64() * 1e3;
-                            drop(out);
-                            ms
-                        })
-                        .collect(),
-                );
-                tracing::info!(op, variant, ms, "measured");
-                rows.push(Row { op: op.into(), shape, variant, ms, tflops: flops / (ms / 1e3) / 1e12 });
-            };
-        let flat = |x: Tensor<B, 4>| x.slice(s![0..1, 0..1, 0..1, 0..1]).reshape([1]);
+        let mut push = |op: &str, shape: String, variant: String, flops: f64, ms: f64| {
+            tracing::info!(op, variant, ms, "measured");
+            rows.push(Row { op: op.into(), shape, variant, ms, tflops: flops / (ms / 1e3) / 1e12 });
+        };
         let computes = [Compute::F32, Compute::Bf16];
 
         let n = 4096;
@@ -65,9 +43,8 @@ impl OnBackend for OpsBench {
         let b = Tensor::<B, 2>::random([n, n], Distribution::Normal(0.0, 1.0), &device);
         for c in computes {
             let (a, b) = (c.cast(a.clone()), c.cast(b.clone()));
-            time("matmul", format!("{n}x{n}x{n}"), format!("{c:?}"), 2.0 * (n as f64).powi(3), &mut || {
-                a.clone().matmul(b.clone()).slice(s![0..1, 0..1]).reshape([1])
-            });
+            let ms = time::<B, _>(&device, r, || a.clone().matmul(b.clone()));
+            push("matmul", format!("{n}x{n}x{n}"), format!("{c:?}"), 2.0 * (n as f64).powi(3), ms);
         }
 
         // 3x3 convolution, [192, 128, 32, 32] → 128 channels: 12 frames of a batch of 16 at 32 px.
@@ -77,19 +54,16 @@ impl OnBackend for OpsBench {
         for mode in [ConvMode::Native, ConvMode::Gemm] {
             for c in computes {
                 let conv = Conv2d::new(ch, ch, 3, 1, &device).with_mode(mode, c);
-                let shape = format!("[{bn},{ch},{px},{px}]->{ch}");
-                time("conv3x3", shape, format!("{mode:?} {c:?}"), flops, &mut || {
-                    flat(conv.forward(x.clone()))
-                });
+                let ms = time::<B, _>(&device, r, || conv.forward(x.clone()));
+                push("conv3x3", format!("[{bn},{ch},{px},{px}]->{ch}"), format!("{mode:?} {c:?}"), flops, ms);
             }
         }
 
         let norm = GroupNorm::new(32, ch, &device);
         let bytes = 2.0 * (bn * ch * px * px * 4) as f64;
         // Reported as TB/s of f32 traffic (one read, one write), not FLOP/s.
-        time("group norm", format!("[{bn},{ch},{px},{px}]"), "f32 (TB/s)".into(), bytes, &mut || {
-            flat(norm.forward(x.clone()))
-        });
+        let ms = time::<B, _>(&device, r, || norm.forward(x.clone()));
+        push("group norm", format!("[{bn},{ch},{px},{px}]"), "f32 (TB/s)".into(), bytes, ms);
 
         // Spatial self-attention at 32 px: 192 images, 4 heads of 64 over 1024 tokens.
         let (heads, len, dh) = (4, 1024, 64);
@@ -97,15 +71,15 @@ impl OnBackend for OpsBench {
         let flops = 4.0 * (bn * heads) as f64 * (len * len * dh) as f64;
         for c in computes {
             let shape = format!("[{bn},{heads},{len},{dh}]");
-            time("attention", shape.clone(), format!("burn {c:?}"), flops, &mut || {
-                flat(attention(q.clone(), q.clone(), q.clone(), heads, c).unsqueeze())
-            });
-            time("attention", shape, format!("naive {c:?}"), flops, &mut || {
+            let ms = time::<B, _>(&device, r, || attention(q.clone(), q.clone(), q.clone(), heads, c));
+            push("attention", shape.clone(), format!("burn {c:?}"), flops, ms);
+            let ms = time::<B, _>(&device, r, || {
                 let split = |x: Tensor<B, 3>| c.cast(x.reshape([bn, len, heads, dh]).swap_dims(1, 2));
                 let (q, k, v) = (split(q.clone()), split(q.clone()), split(q.clone()));
                 let w = burn::tensor::activation::softmax(q.matmul(k.transpose()).mul_scalar(0.125), 3);
-                flat(c.output(w.matmul(v)))
+                c.output(w.matmul(v))
             });
+            push("attention", shape, format!("naive {c:?}"), flops, ms);
         }
         rows
     }
