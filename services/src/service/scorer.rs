@@ -47,19 +47,17 @@ pub struct ScoresFile {
 pub fn latency(h: &TensorHeader, scored_ns: u64) -> Latency {
     let mut l = Latency::default();
     let mut work = 0.0;
-    for s in Stage::ALL {
-        let (a, b) = (h.started_ns[s as usize], h.finished_ns[s as usize]);
-        if a > 0 && b >= a {
-            let ms = (b - a) as f64 / 1e6;
-            l.stages_ms.insert(s.name().to_string(), ms);
-            work += ms;
-        }
-    }
+    // The previous stamped stage and its end, for the hop to the next.
     let mut last: Option<(Stage, u64)> = None;
     for s in Stage::ALL {
         let (a, b) = (h.started_ns[s as usize], h.finished_ns[s as usize]);
         if a == 0 {
             continue;
+        }
+        if b >= a {
+            let ms = (b - a) as f64 / 1e6;
+            l.stages_ms.insert(s.name().to_string(), ms);
+            work += ms;
         }
         if let Some((prev, end)) = last {
             l.hops_ms.insert(format!("{}→{}", prev.name(), s.name()), a.saturating_sub(end) as f64 / 1e6);
