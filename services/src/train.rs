@@ -26,7 +26,7 @@ use model::diffusion::{Noise, SamplerConfig};
 use model::frame_encoder::{FrameEncoder, LatentSpread, latent_spread};
 use model::metrics;
 use model::parallel::DataParallel;
-use model::simulator::Simulator;
+use model::simulator::{Batch, Simulator};
 use model::training::{OptimConfig, StepLosses, Trainer};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
@@ -410,15 +410,29 @@ fn sampled_mse<B: AutodiffBackend>(
     sensors: bool,
     device: &B::Device,
 ) -> Result<f64> {
-    let sim = ema_model(trainer);
-    let cfg = &sim.config;
     let clips = &clips[..clips.len().min(8)];
-    let present = vec![vec![sensors; cfg.modalities.len()]; clips.len()];
-    let b = batch::<B::InnerBackend>(clips, cfg, &present, device);
-    let sampler = SamplerConfig { kind: SamplerKind::DpmSolver2M, steps: 10, eta: 0.0 };
-    let pred = pixels(sim.predict(&b, &trainer.schedule, sampler, &mut Noise::new(11)))?;
-    let target = b.frames.slice(s![.., cfg.history.., .., .., ..]);
+    let (b, pred) = ema_predict(trainer, clips, sensors, 10, 11, device)?;
+    let target = b.frames.slice(s![.., trainer.model.config.history.., .., .., ..]);
     Ok(metrics::mse(&metrics::to_unit(&pred), &metrics::to_unit(&pixels(target)?)))
+}
+
+/// The EMA model's predictions of `clips` as 8-bit pixels (DPM-Solver++ at `steps`, noise from
+/// `seed`), with every modality present (`sensors`) or every one masked, and the batch they
+/// were made from.
+fn ema_predict<B: AutodiffBackend>(
+    trainer: &Trainer<B>,
+    clips: &[Clip],
+    sensors: bool,
+    steps: usize,
+    seed: u64,
+    device: &B::Device,
+) -> Result<(Batch<B::InnerBackend>, Vec<u8>)> {
+    let sim = ema_model(trainer);
+    let present = vec![vec![sensors; sim.config.modalities.len()]; clips.len()];
+    let b = batch::<B::InnerBackend>(clips, &sim.config, &present, device);
+    let sampler = SamplerConfig { kind: SamplerKind::DpmSolver2M, steps, eta: 0.0 };
+    let pred = pixels(sim.predict(&b, &trainer.schedule, sampler, &mut Noise::new(seed)))?;
+    Ok((b, pred))
 }
 
 /// The EMA weights with the run's configuration: what is saved, sampled and validated.
@@ -443,16 +457,11 @@ fn write_sample<B: AutodiffBackend>(
     out: &Path,
     device: &B::Device,
 ) -> Result<()> {
-    let sim = ema_model(trainer);
-    let cfg = &sim.config;
+    let cfg = &trainer.model.config;
     let (h, t, size) = (cfg.history, cfg.history + cfg.horizon, cfg.image_size);
-    let present = vec![vec![true; cfg.modalities.len()]];
-    let b = batch::<B::InnerBackend>(&[data.read_normalized(clip)?], cfg, &present, device);
-    let sampler = SamplerConfig { kind: SamplerKind::DpmSolver2M, steps: 20, eta: 0.0 };
-    let pred = sim.predict(&b, &trainer.schedule, sampler, &mut Noise::new(7));
+    let (b, pred) = ema_predict(trainer, &[data.read_normalized(clip)?], true, 20, 7, device)?;
     let context = pixels(b.frames.clone().slice(s![.., 0..h, .., .., ..]))?;
     let truth = pixels(b.frames.slice(s![.., h..t, .., .., ..]))?;
-    let pred = pixels(pred)?;
     let dir = out.join("samples");
     std::fs::create_dir_all(&dir)?;
     let title = format!("step {}  clip {clip}", trainer.step);
