@@ -341,6 +341,27 @@ mod tests {
         assert!((w(&blended) - want).abs().max().into_scalar() < 1e-6);
     }
 
+    /// The online model's loss on `b`, the part `part` of it, averaged over a fixed grid of
+    /// timesteps with fixed noise, so that two measurements compare.
+    fn grid_loss(
+        t: &Trainer<AB>,
+        b: &Batch<AB>,
+        part: impl Fn(crate::simulator::Losses<TestBackend>) -> Tensor<TestBackend, 1>,
+    ) -> f32 {
+        let m = t.model.valid();
+        let clip = Batch {
+            frames: b.frames.clone().inner(),
+            signals: b.signals.iter().map(|s| s.clone().inner()).collect(),
+            present: b.present.clone().inner(),
+        };
+        let n = b.frames.dims()[0];
+        let grid: Vec<i64> = (0..10).map(|i| 50 + 100 * i).collect();
+        grid.iter()
+            .map(|&ts| part(m.loss_at(&clip, &t.schedule, &mut Noise::new(9), &vec![ts; n])).into_scalar())
+            .sum::<f32>()
+            / grid.len() as f32
+    }
+
     /// A smooth clip: a pattern drifting across frames, and signals that vary with time.
     fn smooth_clip(cfg: &SimulatorConfig, device: &Device<AB>) -> Batch<AB> {
         let (t, s) = (cfg.history + cfg.horizon, cfg.image_size);
@@ -382,19 +403,7 @@ mod tests {
         };
         let mut trainer = Trainer::<AB>::new(cfg.init(&device), opt, 0);
         // Measured on a fixed grid of timesteps and noise, so the two numbers compare.
-        let grid: Vec<i64> = (0..10).map(|i| 50 + 100 * i).collect();
-        let measure = |t: &Trainer<AB>| -> f32 {
-            let m = t.model.valid();
-            let clip = Batch {
-                frames: b.frames.clone().inner(),
-                signals: b.signals.iter().map(|s| s.clone().inner()).collect(),
-                present: b.present.clone().inner(),
-            };
-            grid.iter()
-                .map(|&ts| m.loss_at(&clip, &t.schedule, &mut Noise::new(9), &[ts]).total.into_scalar())
-                .sum::<f32>()
-                / grid.len() as f32
-        };
+        let measure = |t: &Trainer<AB>| grid_loss(t, &b, |l| l.total);
         let first = measure(&trainer);
         for _ in 0..500 {
             trainer.step(&b);
@@ -450,22 +459,7 @@ mod tests {
         for _ in 0..300 {
             trainer.step(&train);
         }
-        let grid: Vec<i64> = (0..10).map(|i| 50 + 100 * i).collect();
-        let vdm = |present: bool| -> f32 {
-            let m = trainer.model.valid();
-            let b = batch(present, &device);
-            let clip = Batch {
-                frames: b.frames.inner(),
-                signals: b.signals.into_iter().map(|s| s.inner()).collect(),
-                present: b.present.inner(),
-            };
-            grid.iter()
-                .map(|&ts| {
-                    m.loss_at(&clip, &trainer.schedule, &mut Noise::new(9), &[ts, ts]).vdm.into_scalar()
-                })
-                .sum::<f32>()
-                / grid.len() as f32
-        };
+        let vdm = |present: bool| grid_loss(&trainer, &batch(present, &device), |l| l.vdm);
         (vdm(true), vdm(false))
     }
 
