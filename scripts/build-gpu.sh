@@ -6,7 +6,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 # cudarc picks its CUDA API version at build time; the GPU machine's driver speaks CUDA 13.
 export CUDARC_CUDA_VERSION="${CUDARC_CUDA_VERSION:-13000}"
-cargo build --release -j2 --features cuda --target-dir target/cuda --bin mmsim
+cargo build --release -j2 --features "${FEATURES:-cuda}" --target-dir target/cuda --bin mmsim
 if [[ "${1:-}" == "--tests" ]]; then
   # The model's tests, CUDA ones included, as a binary to run there.
   cargo test --release -j2 --features cuda --target-dir target/cuda -p model --no-run --message-format=json \
