@@ -15,7 +15,8 @@ G=/tmp/mmsim-gpu; mkdir -p $G && tar -xzf "${BUNDLE:-gpu-bin/bundle.tgz}" -C $G 
 C=/tmp/cubecl-cache; mkdir -p $C
 # (Only into an empty folder: a warm machine keeps its newer cache, and the caches are append logs.)
 [[ -f gpu-bin/cubecl-cache.tgz && -z "$(ls -A $C)" ]] && tar -xzf gpu-bin/cubecl-cache.tgz -C $C && echo "cache restored: $(du -sh $C | cut -f1)"
-cat > cubecl.toml <<TOML
+config() { # the cubecl.toml of a working directory; "profile" adds CubeCL's per-kernel timing
+  cat <<TOML
 [compilation]
 cache = { file = "$C" }
 [compilation.logger]
@@ -28,8 +29,12 @@ cache = { file = "$C" }
 level = "minimal"
 file = "$W/autotune.log"
 TOML
-# PROFILE=1: a per-kernel time summary at every device sync (each kernel is timed on its own).
-[[ -n "${PROFILE:-}" ]] && printf '[profiling.logger]\nlevel = "basic"\nfile = "%s"\n' "$W/profile.log" >> cubecl.toml
+  # A per-kernel time summary at every device sync (each kernel is timed on its own, so the
+  # run itself is slower: only the profile steps use it).
+  [[ "${1:-}" == profile ]] && printf '[profiling.logger]\nlevel = "basic"\nfile = "%s"\n' "$W/profile.log"
+}
+config > cubecl.toml
+P=$W/profile-dir; mkdir -p $P && config profile > $P/cubecl.toml
 export LD_LIBRARY_PATH="$G/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
 # services=info logs every measurement as it is made, so a crash keeps the earlier ones.
 export RUST_LOG="${RUST_LOG:-warn,services=info}" PYTHONUNBUFFERED=1
@@ -63,7 +68,7 @@ for what in "$@"; do
     # Short variants for a call with little device time left.
     paper-quick) step burn-paper-quick 240 $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1,16 --clip-steps 20 --train-batch 0 --repeats 3 ;;
     paper-b1) step burn-paper-b1 ${LIMIT:-400} $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1 --clip-steps 20 --train-batch 0 --repeats 3 ;;
-    profile-b1) step burn-paper-profile ${LIMIT:-200} $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1 --clip-steps 0 --train-batch 0 --repeats 2 ;;
+    profile-b1) step burn-paper-profile ${LIMIT:-200} env -C $P $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1 --clip-steps 0 --train-batch 0 --repeats 2 ;;
     torch-profile) step torch-paper-profile 60 python3 bench/unet_torch.py model/presets/paper.json --profile ;;
     torch-quick) step torch-paper-quick 70 python3 bench/unet_torch.py model/presets/paper.json --flops "$FLOPS" --clip-steps 20 --train-batch 0 --repeats 5 ;;
     tests-quick) step model-tests 60 $G/model-tests --test-threads 1 bf16_compute_on_cuda ;;
