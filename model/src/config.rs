@@ -12,7 +12,7 @@ use crate::expert::ExpertConfig;
 use crate::frame_encoder::FrameEncoderConfig;
 use crate::fusion::FusionKind;
 use crate::interaction::InteractionKind;
-use crate::layers::{Compute, ConvMode};
+use crate::layers::Kernels;
 use crate::video::unet::UNet3dConfig;
 
 /// How the action features are learned (the paper's method, or a Table 2 baseline).
@@ -103,9 +103,10 @@ impl SimulatorConfig {
         self.modalities.iter().position(|x| *x == m)
     }
 
-    pub fn with_conv(mut self, conv: ConvMode, compute: Compute) -> Self {
-        self.unet.conv = conv;
-        self.unet.compute = compute;
+    pub fn with_kernels(mut self, k: Kernels) -> Self {
+        self.unet.conv = k.conv;
+        self.unet.compute = k.compute;
+        self.unet.norm = k.norm;
         self
     }
 

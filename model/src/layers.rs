@@ -52,6 +52,26 @@ pub enum ConvMode {
     Gemm,
 }
 
+/// How group normalisation sums its groups; both keep the statistics in f32.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NormMode {
+    /// Products with a ones vector: ten times faster than the reductions on the CPU backend.
+    #[default]
+    Matmul,
+    /// The backend's reductions: on the GPU an f32 product would run in TF32.
+    Reduce,
+}
+
+/// The implementation of each heavy operation. What pays differs between the CPU and GPU
+/// backends (measured in `docs/BENCHMARKS.md`); the parameters are the same for all of them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Kernels {
+    pub conv: ConvMode,
+    pub compute: Compute,
+    pub norm: NormMode,
+}
+
 /// Parameters of a [`Dense`] layer.
 pub fn dense_params(d_in: usize, d_out: usize, bias: bool) -> usize {
     d_in * d_out + if bias { d_out } else { 0 }
@@ -273,14 +293,14 @@ fn pad_zeros<B: Backend, const D: usize>(x: Tensor<B, D>, pads: [(usize, usize);
 }
 
 /// Group normalization, `Y = (X − μ_g) / √(σ²_g + ε) · γ + β` over groups of channels (with
-/// all their pixels), in f32. The group means are matrix products with a ones vector: on the
-/// CPU backend that is ten times faster than its reductions (measured in `docs/BENCHMARKS.md`).
+/// all their pixels), in f32, the group sums as [`NormMode`] says.
 #[derive(Module, Debug)]
 pub struct GroupNorm<B: Backend> {
     pub gamma: Param<Tensor<B, 1>>,
     pub beta: Param<Tensor<B, 1>>,
     pub groups: usize,
     pub epsilon: f64,
+    pub mode: NormMode,
 }
 
 impl<B: Backend> GroupNorm<B> {
@@ -291,7 +311,13 @@ impl<B: Backend> GroupNorm<B> {
             beta: Initializer::Zeros.init([channels], device),
             groups,
             epsilon: 1e-5,
+            mode: NormMode::Matmul,
         }
+    }
+
+    pub fn with_mode(mut self, mode: NormMode) -> Self {
+        self.mode = mode;
+        self
     }
 
     /// # Shapes
@@ -300,11 +326,15 @@ impl<B: Backend> GroupNorm<B> {
         let dims = x.dims();
         let (n, c) = (dims[0], dims[1]);
         let len = x.shape().num_elements() / (n * self.groups);
-        let device = x.device();
-        let ones = Tensor::<B, 2>::ones([len, 1], &device).div_scalar(len as f32);
         let g = x.reshape([n * self.groups, len]);
-        let mean = g.clone().matmul(ones.clone());
-        let var = (g.clone().square().matmul(ones) - mean.clone().square()).clamp_min(0.0);
+        let (mean, mean_square) = match self.mode {
+            NormMode::Matmul => {
+                let ones = Tensor::<B, 2>::ones([len, 1], &g.device()).div_scalar(len as f32);
+                (g.clone().matmul(ones.clone()), g.clone().square().matmul(ones))
+            }
+            NormMode::Reduce => (g.clone().mean_dim(1), g.clone().square().mean_dim(1)),
+        };
+        let var = (mean_square - mean.clone().square()).clamp_min(0.0);
         let y = (g - mean) / (var + self.epsilon).sqrt();
         let mut shape = [1usize; D];
         shape[0] = n;
@@ -424,9 +454,12 @@ mod tests {
     fn group_norm_matches_burns() {
         let device = Default::default();
         let x = Tensor::<TestBackend, 4>::random([2, 6, 3, 5], Distribution::Normal(1.0, 2.0), &device);
-        let ours = GroupNorm::<TestBackend>::new(3, 6, &device).forward(x.clone());
-        let burns = burn::nn::GroupNormConfig::new(3, 6).init::<TestBackend>(&device).forward(x);
-        assert!((ours - burns).abs().max().into_scalar() < 1e-4);
+        let burns = burn::nn::GroupNormConfig::new(3, 6).init::<TestBackend>(&device).forward(x.clone());
+        for mode in [NormMode::Matmul, NormMode::Reduce] {
+            let ours = GroupNorm::<TestBackend>::new(3, 6, &device).with_mode(mode).forward(x.clone());
+            let err = (ours - burns.clone()).abs().max().into_scalar();
+            assert!(err < 1e-4, "{mode:?}: {err}");
+        }
     }
 
     #[test]

@@ -7,6 +7,7 @@ use std::str::FromStr;
 
 use burn::backend::{Autodiff, Flex};
 use burn::tensor::backend::{AutodiffBackend, Backend};
+use model::layers::{Compute, ConvMode, Kernels, NormMode};
 
 /// The CPU backend.
 pub type Cpu = Flex;
@@ -113,11 +114,11 @@ pub fn dispatch_autodiff<W: OnAutodiff>(spec: DeviceSpec, work: W) -> Result<W::
     }
 }
 
-/// The conv mode and precision that pay on a device (measured: `docs/BENCHMARKS.md`).
-pub fn fast_settings(spec: DeviceSpec) -> (model::layers::ConvMode, model::layers::Compute) {
+/// The kernels that pay on a device (measured: `docs/BENCHMARKS.md`).
+pub fn fast_settings(spec: DeviceSpec) -> Kernels {
     match spec {
-        DeviceSpec::Cpu => (model::layers::ConvMode::Native, model::layers::Compute::F32),
-        DeviceSpec::Cuda(_) => (model::layers::ConvMode::Gemm, model::layers::Compute::Bf16),
+        DeviceSpec::Cpu => Kernels { conv: ConvMode::Native, compute: Compute::F32, norm: NormMode::Matmul },
+        DeviceSpec::Cuda(_) => Kernels { conv: ConvMode::Gemm, compute: Compute::Bf16, norm: NormMode::Reduce },
     }
 }
 

@@ -465,6 +465,9 @@ pub struct BenchModelArgs {
     /// `f32` or `bf16` matrix work (default: the device's fast choice)
     #[arg(long)]
     pub compute: Option<String>,
+    /// `matmul` or `reduce` group-norm sums (default: the device's fast choice)
+    #[arg(long)]
+    pub norm: Option<String>,
     #[arg(long, default_value_t = 10)]
     pub repeats: usize,
     /// Print JSON

@@ -241,8 +241,7 @@ impl<B: AutodiffBackend> Engine<B> {
 fn train<B: AutodiffBackend>(job: TrainJob, devices: Vec<B::Device>) -> Result<Vec<StepLosses>> {
     let device = devices[0].clone();
     let data = ClipDataset::open(&job.data)?;
-    let (conv, compute) = crate::backend::fast_settings(job.device);
-    let cfg = job.config.clone().with_conv(conv, compute);
+    let cfg = job.config.clone().with_kernels(crate::backend::fast_settings(job.device));
     check_compatible(&data, &cfg)?;
     let train_idx = data.indices(Some(Split::Train));
     if train_idx.is_empty() {

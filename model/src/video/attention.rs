@@ -103,7 +103,7 @@ impl<B: Backend> SpatialTransformer<B> {
         device: &B::Device,
     ) -> Self {
         Self {
-            norm: group_norm(o.groups, c, device),
+            norm: group_norm(o.groups, c, o.norm, device),
             proj_in: Dense::new(c, c, true, device).with_compute(o.compute),
             norm_self: layer_norm(c, device),
             self_attention: Attention::new(c, c, heads, o.compute, device),

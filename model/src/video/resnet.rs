@@ -6,7 +6,7 @@ use burn::tensor::activation::silu;
 
 use super::{batch_into_frames, frames_into_batch};
 use crate::layers::{
-    Compute, Conv2d, ConvMode, Dense, GroupNorm, TemporalConv, conv_params, dense_params,
+    Compute, Conv2d, ConvMode, Dense, GroupNorm, NormMode, TemporalConv, conv_params, dense_params,
     temporal_conv_params,
 };
 
@@ -15,8 +15,8 @@ pub fn norm_params(c: usize) -> usize {
     2 * c
 }
 
-pub fn group_norm<B: Backend>(groups: usize, c: usize, device: &B::Device) -> GroupNorm<B> {
-    GroupNorm::new(groups.min(c), c, device)
+pub fn group_norm<B: Backend>(groups: usize, c: usize, mode: NormMode, device: &B::Device) -> GroupNorm<B> {
+    GroupNorm::new(groups.min(c), c, device).with_mode(mode)
 }
 
 /// `h = conv2(silu(norm2(conv1(silu(norm1(x))) + W silu(temb))))`, `out = skip(x) + h`, with the
@@ -39,16 +39,17 @@ pub struct BlockOptions {
     pub dropout: f64,
     pub conv: ConvMode,
     pub compute: Compute,
+    pub norm: NormMode,
 }
 
 impl<B: Backend> ResBlock2d<B> {
     pub fn new(c_in: usize, c_out: usize, c_time: usize, o: BlockOptions, device: &B::Device) -> Self {
         let conv = |i, k: usize| Conv2d::new(i, c_out, k, 1, device).with_mode(o.conv, o.compute);
         Self {
-            norm1: group_norm(o.groups, c_in, device),
+            norm1: group_norm(o.groups, c_in, o.norm, device),
             conv1: conv(c_in, 3),
             time: Dense::new(c_time, c_out, true, device).with_compute(o.compute),
-            norm2: group_norm(o.groups, c_out, device),
+            norm2: group_norm(o.groups, c_out, o.norm, device),
             dropout: DropoutConfig::new(o.dropout).init(),
             conv2: conv(c_out, 3).zeroed(),
             skip: (c_in != c_out).then(|| conv(c_in, 1)),
@@ -89,7 +90,7 @@ impl<B: Backend> TemporalConvBlock<B> {
                 conv
             })
             .collect();
-        Self { norms: (0..depth).map(|_| group_norm(o.groups, c, device)).collect(), convs }
+        Self { norms: (0..depth).map(|_| group_norm(o.groups, c, o.norm, device)).collect(), convs }
     }
 
     /// # Shapes

@@ -20,7 +20,7 @@ use super::resnet::{
     temporal_block_flops, temporal_block_params,
 };
 use super::{batch_into_frames, frames_into_batch, timestep_embedding, upsample2x};
-use crate::layers::{Compute, Conv2d, ConvMode, Dense, GroupNorm, conv_params, dense_params};
+use crate::layers::{Compute, Conv2d, ConvMode, Dense, GroupNorm, NormMode, conv_params, dense_params};
 
 /// Configuration of the UNet; field names are final once a checkpoint is saved.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -50,6 +50,8 @@ pub struct UNet3dConfig {
     pub conv: ConvMode,
     #[serde(default)]
     pub compute: Compute,
+    #[serde(default)]
+    pub norm: NormMode,
 }
 
 /// One spatio-temporal layer.
@@ -190,6 +192,7 @@ impl UNet3dConfig {
             dropout: self.dropout,
             conv: self.conv,
             compute: self.compute,
+            norm: self.norm,
         }
     }
 
@@ -324,7 +327,7 @@ impl UNet3dConfig {
             down: plan.down.iter().map(|l| level(l, false)).collect(),
             mid: vec![self.layer(mid, device), self.layer(LayerPlan { attention: false, ..mid }, device)],
             up: plan.up.iter().map(|l| level(l, true)).collect(),
-            norm_out: group_norm(self.norm_groups, b, device),
+            norm_out: group_norm(self.norm_groups, b, self.norm, device),
             conv_out: conv(b, 3, 3, 1).zeroed(),
             frames: self.frames,
             base_channels: b,
@@ -433,6 +436,7 @@ mod tests {
             dropout: 0.0,
             conv: ConvMode::Native,
             compute: Compute::F32,
+            norm: NormMode::Matmul,
         }
     }
 

@@ -13,6 +13,7 @@ use burn::tensor::backend::Backend;
 
 use crate::backend::{DeviceSpec, dispatch, dispatch_autodiff, fast_settings};
 use crate::cli::{BenchModelArgs, BenchOpsArgs};
+use ::model::layers::Kernels;
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
@@ -45,19 +46,21 @@ fn time<B: Backend, T>(device: &B::Device, repeats: usize, mut f: impl FnMut() -
 pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
     let device: DeviceSpec = args.device.parse().map_err(|e: String| anyhow!(e))?;
     let gpu = device != DeviceSpec::Cpu;
-    let (conv, compute) = fast_settings(device);
+    let fast = fast_settings(device);
     fn parse<T: serde::de::DeserializeOwned>(s: &Option<String>, what: &str) -> Result<Option<T>> {
         s.as_ref()
             .map(|v| serde_json::from_str(&format!("\"{v}\"")).map_err(|_| anyhow!("{what}")))
             .transpose()
     }
-    let conv = parse(&args.conv, "`--conv` takes native or gemm")?.unwrap_or(conv);
-    let compute = parse(&args.compute, "`--compute` takes f32 or bf16")?.unwrap_or(compute);
+    let kernels = Kernels {
+        conv: parse(&args.conv, "`--conv` takes native or gemm")?.unwrap_or(fast.conv),
+        compute: parse(&args.compute, "`--compute` takes f32 or bf16")?.unwrap_or(fast.compute),
+        norm: parse(&args.norm, "`--norm` takes matmul or reduce")?.unwrap_or(fast.norm),
+    };
     let job = model::ModelBench {
         preset: args.preset,
         device,
-        conv,
-        compute,
+        kernels,
         batches: if args.batch.is_empty() { if gpu { vec![1, 16] } else { vec![1, 4] } } else { args.batch },
         train_batch: args.train_batch.unwrap_or(if gpu { 18 } else { 4 }),
         clip_steps: args.clip_steps,
@@ -67,13 +70,13 @@ pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
     if args.json {
         println!("{}", serde_json::to_string_pretty(&rows)?);
     } else {
-        println!("| preset | device | conv | compute | what | batch | median ms | TFLOP/s |");
-        println!("|---|---|---|---|---|---|---|---|");
+        println!("| preset | device | conv | compute | norm | what | batch | median ms | TFLOP/s |");
+        println!("|---|---|---|---|---|---|---|---|---|");
         for r in &rows {
             let tf = r.tflops.map_or("-".into(), |t| format!("{t:.3}"));
             println!(
-                "| {} | {} | {:?} | {:?} | {} | {} | {:.2} | {tf} |",
-                r.preset, r.device, r.conv, r.compute, r.what, r.batch, r.ms
+                "| {} | {} | {:?} | {:?} | {:?} | {} | {} | {:.2} | {tf} |",
+                r.preset, r.device, r.conv, r.compute, r.norm, r.what, r.batch, r.ms
             );
         }
     }

@@ -12,7 +12,7 @@ use burn::prelude::*;
 use burn::tensor::backend::AutodiffBackend;
 use model::config::SimulatorConfig;
 use model::diffusion::{Noise, SamplerConfig, Schedule};
-use model::layers::{Compute, ConvMode};
+use model::layers::{Compute, ConvMode, Kernels, NormMode};
 use model::simulator::{Batch, Simulator};
 use model::training::{OptimConfig, Trainer};
 use serde::{Deserialize, Serialize};
@@ -34,13 +34,13 @@ pub struct Row {
     pub tflops: Option<f64>,
     pub conv: ConvMode,
     pub compute: Compute,
+    pub norm: NormMode,
 }
 
 pub struct ModelBench {
     pub preset: String,
     pub device: DeviceSpec,
-    pub conv: ConvMode,
-    pub compute: Compute,
+    pub kernels: Kernels,
     pub batches: Vec<usize>,
     pub train_batch: usize,
     pub clip_steps: Vec<usize>,
@@ -52,7 +52,7 @@ impl OnAutodiff for ModelBench {
 
     fn run<AB: AutodiffBackend>(self, device: AB::Device) -> Self::Output {
         type Inner<AB> = <AB as AutodiffBackend>::InnerBackend;
-        let cfg = SimulatorConfig::preset(&self.preset)?.with_conv(self.conv, self.compute);
+        let cfg = SimulatorConfig::preset(&self.preset)?.with_kernels(self.kernels);
         let row = |what: &str, batch: usize, ms: f64, flops: Option<u64>| Row {
             preset: self.preset.clone(),
             device: self.device.to_string(),
@@ -60,8 +60,9 @@ impl OnAutodiff for ModelBench {
             batch,
             ms,
             tflops: flops.map(|f| f as f64 / (ms / 1e3) / 1e12),
-            conv: self.conv,
-            compute: self.compute,
+            conv: self.kernels.conv,
+            compute: self.kernels.compute,
+            norm: self.kernels.norm,
         };
         let mut rows = Vec::new();
         let sim: Simulator<Inner<AB>> = cfg.init(&device);

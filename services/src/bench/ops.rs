@@ -4,7 +4,7 @@
 
 use burn::prelude::*;
 use burn::tensor::Distribution;
-use model::layers::{Compute, Conv2d, ConvMode, GroupNorm, attention};
+use model::layers::{Compute, Conv2d, ConvMode, GroupNorm, NormMode, attention};
 use serde::{Deserialize, Serialize};
 
 use super::time;
@@ -59,11 +59,13 @@ impl OnBackend for OpsBench {
             }
         }
 
-        let norm = GroupNorm::new(32, ch, &device);
         let bytes = 2.0 * (bn * ch * px * px * 4) as f64;
-        // Reported as TB/s of f32 traffic (one read, one write), not FLOP/s.
-        let ms = time::<B, _>(&device, r, || norm.forward(x.clone()));
-        push("group norm", format!("[{bn},{ch},{px},{px}]"), "f32 (TB/s)".into(), bytes, ms);
+        for mode in [NormMode::Matmul, NormMode::Reduce] {
+            let norm = GroupNorm::new(32, ch, &device).with_mode(mode);
+            // Reported as TB/s of f32 traffic (one read, one write), not FLOP/s.
+            let ms = time::<B, _>(&device, r, || norm.forward(x.clone()));
+            push("group norm", format!("[{bn},{ch},{px},{px}]"), format!("{mode:?} f32 (TB/s)"), bytes, ms);
+        }
 
         // Spatial self-attention at 32 px: 192 images, 4 heads of 64 over 1024 tokens.
         let (heads, len, dh) = (4, 1024, 64);
