@@ -216,6 +216,18 @@ impl<B: Backend> Conv2d<B> {
         let s = self.stride;
         let (ho, wo) = (h.div_ceil(s), w.div_ceil(s));
         let x = self.compute.cast(x);
+        if k == 3 && !B::ad_enabled(&x.device()) {
+            // Without autodiff: the 3x3 windows of the padded input as a strided view, `[N, C,
+            // Ho, Wo, 3, 3]`, laid out as `[N, 9C]` by one copy. (burn's unfold backward walks
+            // the windows one by one, so training takes the concatenation below.)
+            let xp = pad_zeros(x, [(0, 0), (0, 0), (1, 1), (1, 1)]);
+            let windows: Tensor<B, 6> = xp.unfold::<5, _>(2, 3, s).unfold(3, 3, s);
+            let cols = windows.permute([0, 1, 4, 5, 2, 3]).reshape([n, c * 9, ho * wo]);
+            // [O, C, 3, 3] as [O, 9C]: channels outer, (dy, dx) inner, as in the view.
+            let weight = self.weight.val().reshape([1, o, c * 9]);
+            let y = self.compute.cast(weight).matmul(cols);
+            return self.compute.output(y).reshape([n, o, ho, wo]);
+        }
         let cols = if k == 1 {
             if s == 1 { x } else { x.slice(s![.., .., 0..h;2, 0..w;2]) }
         } else {
@@ -273,9 +285,13 @@ impl<B: Backend> TemporalConv<B> {
         // Three shifted copies in time, then one product over (shift, channel).
         let xc = self.compute.cast(x);
         let xp = pad_zeros(xc, [(0, 0), (1, 1), (0, 0), (0, 0), (0, 0)]);
-        let views: Vec<_> = (0..3).map(|k| xp.clone().slice(s![.., k..k + t, .., .., ..])).collect();
-        // [B, T, 3, C, HW] → [B*T, 3C, HW]
-        let cols = Tensor::stack::<6>(views, 2).reshape([b * t, 3 * c, h * w]);
+        // [B, T, 3, C, H, W]: a strided view copied once without autodiff (see `Conv2d`).
+        let shifted: Tensor<B, 6> = if B::ad_enabled(&xp.device()) {
+            Tensor::stack((0..3).map(|k| xp.clone().slice(s![.., k..k + t, .., .., ..])).collect(), 2)
+        } else {
+            xp.unfold::<6, _>(1, 3, 1).permute([0, 1, 5, 2, 3, 4])
+        };
+        let cols = shifted.reshape([b * t, 3 * c, h * w]);
         let weight = self.weight.val().permute([0, 2, 1]).reshape([1, o, 3 * c]);
         let y = self.compute.cast(weight).matmul(cols);
         let y = self.compute.output(y).reshape([b, t, o, h, w]);
@@ -383,6 +399,8 @@ pub fn attention<B: Backend>(
 mod tests {
     use super::*;
     use crate::TestBackend;
+    use burn::backend::Autodiff;
+    use burn::module::AutodiffModule;
     use burn::tensor::Distribution;
 
     #[test]
@@ -392,10 +410,14 @@ mod tests {
             let conv = Conv2d::<TestBackend>::new(5, 7, k, s, &device);
             let x = Tensor::<TestBackend, 4>::random([2, 5, 8, 6], Distribution::Normal(0.0, 1.0), &device);
             let native = conv.forward(x.clone());
-            let gemm = Conv2d { mode: ConvMode::Gemm, ..conv }.forward(x);
-            assert_eq!(native.dims(), gemm.dims(), "k={k} s={s}");
-            let err = (native - gemm).abs().max().into_scalar();
-            assert!(err < 1e-4, "k={k} s={s}: max difference {err}");
+            let gemm = Conv2d { mode: ConvMode::Gemm, ..conv.clone() };
+            // Without autodiff the windows are a strided view; with it, a concatenation.
+            let tracked = Conv2d::<Autodiff<TestBackend>>::from_inner(gemm.clone());
+            for (path, y) in [("view", gemm.forward(x.clone())), ("cat", tracked.forward(Tensor::from_inner(x.clone())).inner())] {
+                assert_eq!(native.dims(), y.dims(), "k={k} s={s} {path}");
+                let err = (native.clone() - y).abs().max().into_scalar();
+                assert!(err < 1e-4, "k={k} s={s} {path}: max difference {err}");
+            }
         }
     }
 
@@ -468,8 +490,12 @@ mod tests {
         let conv = TemporalConv::<TestBackend>::new(3, 2, false, &device);
         let x = Tensor::<TestBackend, 5>::random([1, 4, 3, 2, 2], Distribution::Normal(0.0, 1.0), &device);
         let y = conv.forward(x.clone());
-        let gemm = TemporalConv { mode: ConvMode::Gemm, ..conv.clone() }.forward(x.clone());
-        assert!((y.clone() - gemm).abs().max().into_scalar() < 1e-5, "both modes agree");
+        let gemm = TemporalConv { mode: ConvMode::Gemm, ..conv.clone() };
+        let tracked = TemporalConv::<Autodiff<TestBackend>>::from_inner(gemm.clone());
+        let cat = tracked.forward(Tensor::from_inner(x.clone())).inner();
+        for (path, other) in [("view", gemm.forward(x.clone())), ("cat", cat)] {
+            assert!((y.clone() - other).abs().max().into_scalar() < 1e-5, "gemm ({path}) agrees with native");
+        }
         // Frame 1, pixel (0, 1), output channel 1, by hand: sum over k of W[1, c, k] x[t - 1 + k].
         let w = conv.weight.val().into_data().to_vec::<f32>().unwrap();
         let b = conv.bias.val().into_data().to_vec::<f32>().unwrap();
