@@ -466,13 +466,11 @@ mod tests {
     /// The future is unknowable from the frames alone, so a model that predicts it must have
     /// read the sensors through the experts, fusion, interaction and the UNet's
     /// cross-attention. `L_NORM` is off: it pins `|y'_t|` to the frame-to-frame change of
-    /// `z_x`, which is zero here wherever the frames hold still (see the next test).
-    ///
-    /// Not yet robust: run alone (release) it passes; in the full suite, whose tests draw from
-    /// the backend's random generator in parallel and so give this model another
-    /// initialisation, it measured 0.02274 with the sensors against 0.02299 masked.
+    /// `z_x`, which is zero here wherever the frames hold still (see the next test). Measured
+    /// (two runs beside the next test): 0.0195 with the sensors against 0.0666 masked, 0.0230
+    /// against 0.1251; before the UNet scaled its condition tokens (`TokenScale`), 0.02274
+    /// against 0.02299.
     #[test]
-    #[ignore = "depends on the initialisation: passes alone, measured 0.02274 vs 0.02299 in the full suite"]
     fn the_sensors_carry_what_the_frames_cannot_show() {
         let (with, without) = sensors_against_masked(0.0);
         assert!(
@@ -481,13 +479,14 @@ mod tests {
         );
     }
 
-    /// The same at the paper's weight (λ3 = 0.1): measured 0.020466998 with the sensors and
-    /// 0.020467006 without — `L_NORM` drives the interaction vectors, which are the tokens the
-    /// UNet attends to, to the (here zero) frame change, and nothing of the sensors reaches the
-    /// video model. On the synthetic world the change is small too (|Δz_x| ≈ 0.25 against
-    /// |z_x| ≈ 2), a candidate cause of the missing action gain (docs/BENCHMARKS.md).
+    /// The same at the paper's weight (λ3 = 0.1). `L_NORM` drives the interaction vectors, the
+    /// tokens the UNet attends to, to the frame change, which in this test is zero but at the
+    /// one frame where the future starts: the sensors can only speak through that token.
+    /// Measured 0.020466998 with the sensors and 0.020467006 masked while the tokens entered the
+    /// UNet unscaled; with `TokenScale`, 0.02068 against 0.02409 and 0.02606 against 0.02546
+    /// (two runs): the sensors get through, but not reliably, nor by half.
     #[test]
-    #[ignore = "fails today: at λ3 = 0.1 the loss with and without sensors agrees to 7 digits"]
+    #[ignore = "fails today: at λ3 = 0.1 the sensors lower the loss by 14 % in one run of two, not by half"]
     fn the_sensors_carry_what_the_frames_cannot_show_at_the_papers_norm_weight() {
         let (with, without) = sensors_against_masked(0.1);
         assert!(
