@@ -17,7 +17,13 @@ fn time<F: FnMut()>(name: &str, mut f: F) {
 
 fn main() {
     let d = Default::default();
-    let o = BlockOptions { groups: 8, dropout: 0.0, conv: ConvMode::Native, compute: Compute::F32, norm: NormMode::Matmul };
+    let o = BlockOptions {
+        groups: 8,
+        dropout: 0.0,
+        conv: ConvMode::Native,
+        compute: Compute::F32,
+        norm: NormMode::Matmul,
+    };
     for (c, r) in [(32usize, 32usize), (64, 16), (64, 8)] {
         let n = 32; // 4 clips x 8 frames
         let x = Tensor::<Flex, 4>::random([n, c, r, r], Distribution::Normal(0.0, 1.0), &d);

@@ -413,7 +413,10 @@ mod tests {
             let gemm = Conv2d { mode: ConvMode::Gemm, ..conv.clone() };
             // Without autodiff the windows are a strided view; with it, a concatenation.
             let tracked = Conv2d::<Autodiff<TestBackend>>::from_inner(gemm.clone());
-            for (path, y) in [("view", gemm.forward(x.clone())), ("cat", tracked.forward(Tensor::from_inner(x.clone())).inner())] {
+            for (path, y) in [
+                ("view", gemm.forward(x.clone())),
+                ("cat", tracked.forward(Tensor::from_inner(x.clone())).inner()),
+            ] {
                 assert_eq!(native.dims(), y.dims(), "k={k} s={s} {path}");
                 let err = (native.clone() - y).abs().max().into_scalar();
                 assert!(err < 1e-4, "k={k} s={s} {path}: max difference {err}");

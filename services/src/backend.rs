@@ -118,7 +118,9 @@ pub fn dispatch_autodiff<W: OnAutodiff>(spec: DeviceSpec, work: W) -> Result<W::
 pub fn fast_settings(spec: DeviceSpec) -> Kernels {
     match spec {
         DeviceSpec::Cpu => Kernels { conv: ConvMode::Native, compute: Compute::F32, norm: NormMode::Matmul },
-        DeviceSpec::Cuda(_) => Kernels { conv: ConvMode::Gemm, compute: Compute::Bf16, norm: NormMode::Reduce },
+        DeviceSpec::Cuda(_) => {
+            Kernels { conv: ConvMode::Gemm, compute: Compute::Bf16, norm: NormMode::Reduce }
+        }
     }
 }
 

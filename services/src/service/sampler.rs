@@ -59,7 +59,9 @@ impl OnBackend for Job<'_> {
         let ctx = self.ctx;
         let dir = checkpoint_dir(ctx)?;
         let fail = |e: checkpoint::CheckpointError| ServiceError::Failed(e.to_string());
-        let cfg = checkpoint::load_config(&dir).map_err(fail)?.with_kernels(crate::backend::fast_settings(self.spec));
+        let cfg = checkpoint::load_config(&dir)
+            .map_err(fail)?
+            .with_kernels(crate::backend::fast_settings(self.spec));
         let unet = checkpoint::load_module(cfg.unet.init::<B>(&device), &dir.join(Part::Unet.file_name()))
             .map_err(fail)?;
         let (inputs, mut outputs) = ctx.ports()?;
