@@ -8,8 +8,9 @@ cd "$(dirname "$0")/.."
 export CUDARC_CUDA_VERSION="${CUDARC_CUDA_VERSION:-13000}"
 cargo build --release -j2 --features "${FEATURES:-cuda}" --target-dir target/cuda --bin mmsim
 if [[ "${1:-}" == "--tests" ]]; then
-  # The model's tests, CUDA ones included, as a binary to run there.
-  cargo test --release -j2 --features cuda --target-dir target/cuda -p model --no-run --message-format=json \
+  # The model's tests, CUDA ones included, as a binary to run there. Selecting services too
+  # gives every dependency the binary's features, so nothing is compiled a second time.
+  cargo test --release -j2 --features "services/${FEATURES:-cuda}" --target-dir target/cuda -p model -p services --lib --no-run --message-format=json \
     | python3 -c 'import json,sys
 for l in sys.stdin:
     m=json.loads(l)
