@@ -65,7 +65,8 @@ pub enum NormMode {
 
 /// The implementation of each heavy operation. What pays differs between the CPU and GPU
 /// backends (measured in `docs/BENCHMARKS.md`); the parameters are the same for all of them.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(default)]
 pub struct Kernels {
     pub conv: ConvMode,
     pub compute: Compute,
@@ -216,20 +217,19 @@ impl<B: Backend> Conv2d<B> {
         let s = self.stride;
         let (ho, wo) = (h.div_ceil(s), w.div_ceil(s));
         let x = self.compute.cast(x);
-        if k == 3 && !B::ad_enabled(&x.device()) {
+        let weight = self.weight.val();
+        let (cols, weight) = if k == 1 {
+            let cols = if s == 1 { x } else { x.slice(s![.., .., 0..h;2, 0..w;2]) };
+            (cols.reshape([n, c, ho * wo]), weight.reshape([1, o, c]))
+        } else if !B::ad_enabled(&x.device()) {
             // Without autodiff: the 3x3 windows of the padded input as a strided view, `[N, C,
             // Ho, Wo, 3, 3]`, laid out as `[N, 9C]` by one copy. (burn's unfold backward walks
             // the windows one by one, so training takes the concatenation below.)
             let xp = pad_zeros(x, [(0, 0), (0, 0), (1, 1), (1, 1)]);
             let windows: Tensor<B, 6> = xp.unfold::<5, _>(2, 3, s).unfold(3, 3, s);
-            let cols = windows.permute([0, 1, 4, 5, 2, 3]).reshape([n, c * 9, ho * wo]);
+            let cols = windows.permute([0, 1, 4, 5, 2, 3]).reshape([n, 9 * c, ho * wo]);
             // [O, C, 3, 3] as [O, 9C]: channels outer, (dy, dx) inner, as in the view.
-            let weight = self.weight.val().reshape([1, o, c * 9]);
-            let y = self.compute.cast(weight).matmul(cols);
-            return self.compute.output(y).reshape([n, o, ho, wo]);
-        }
-        let cols = if k == 1 {
-            if s == 1 { x } else { x.slice(s![.., .., 0..h;2, 0..w;2]) }
+            (cols, weight.reshape([1, o, 9 * c]))
         } else {
             let xp = pad_zeros(x, [(0, 0), (0, 0), (1, 1), (1, 1)]);
             let mut views = Vec::with_capacity(9);
@@ -239,11 +239,11 @@ impl<B: Backend> Conv2d<B> {
                     views.push(if s == 1 { v } else { v.slice(s![.., .., 0..h;2, 0..w;2]) });
                 }
             }
-            Tensor::cat(views, 1)
+            // The nine views on channels, (dy, dx) outer and channels inner, as the weight.
+            let cols = Tensor::cat(views, 1).reshape([n, 9 * c, ho * wo]);
+            (cols, weight.permute([0, 2, 3, 1]).reshape([1, o, 9 * c]))
         };
-        // [N, 9C, H*W] by the [O, 9C] weight, with (dy, dx) outer and channels inner.
-        let weight = self.weight.val().permute([0, 2, 3, 1]).reshape([1, o, k * k * c]);
-        let y = self.compute.cast(weight).matmul(cols.reshape([n, k * k * c, ho * wo]));
+        let y = self.compute.cast(weight).matmul(cols);
         self.compute.output(y).reshape([n, o, ho, wo])
     }
 }
