@@ -1,7 +1,7 @@
 use burn::backend::Flex;
 use burn::prelude::*;
 use burn::tensor::Distribution;
-use model::layers::{Compute, ConvMode, NormMode};
+use model::layers::Kernels;
 use model::video::attention::{SpatialTransformer, TemporalAttention};
 use model::video::resnet::{BlockOptions, ResBlock2d, TemporalConvBlock};
 use std::time::Instant;
@@ -17,13 +17,7 @@ fn time<F: FnMut()>(name: &str, mut f: F) {
 
 fn main() {
     let d = Default::default();
-    let o = BlockOptions {
-        groups: 8,
-        dropout: 0.0,
-        conv: ConvMode::Native,
-        compute: Compute::F32,
-        norm: NormMode::Matmul,
-    };
+    let o = BlockOptions { groups: 8, dropout: 0.0, kernels: Kernels::default() };
     for (c, r) in [(32usize, 32usize), (64, 16), (64, 8)] {
         let n = 32; // 4 clips x 8 frames
         let x = Tensor::<Flex, 4>::random([n, c, r, r], Distribution::Normal(0.0, 1.0), &d);

@@ -104,9 +104,7 @@ impl SimulatorConfig {
     }
 
     pub fn with_kernels(mut self, k: Kernels) -> Self {
-        self.unet.conv = k.conv;
-        self.unet.compute = k.compute;
-        self.unet.norm = k.norm;
+        self.unet.kernels = k;
         self
     }
 

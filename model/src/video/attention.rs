@@ -103,15 +103,15 @@ impl<B: Backend> SpatialTransformer<B> {
         device: &B::Device,
     ) -> Self {
         Self {
-            norm: group_norm(o.groups, c, o.norm, device),
-            proj_in: Dense::new(c, c, true, device).with_compute(o.compute),
+            norm: group_norm(o.groups, c, o.kernels.norm, device),
+            proj_in: Dense::new(c, c, true, device).with_compute(o.kernels.compute),
             norm_self: layer_norm(c, device),
-            self_attention: Attention::new(c, c, heads, o.compute, device),
+            self_attention: Attention::new(c, c, heads, o.kernels.compute, device),
             norm_cross: layer_norm(c, device),
-            cross_attention: Attention::new(c, c_cond, heads, o.compute, device),
+            cross_attention: Attention::new(c, c_cond, heads, o.kernels.compute, device),
             norm_ff: layer_norm(c, device),
-            feed_forward: FeedForward::new(c, ff_mult, o.compute, device),
-            proj_out: Dense::zeros(c, c, device).with_compute(o.compute),
+            feed_forward: FeedForward::new(c, ff_mult, o.kernels.compute, device),
+            proj_out: Dense::zeros(c, c, device).with_compute(o.kernels.compute),
         }
     }
 
@@ -151,14 +151,14 @@ impl<B: Backend> TemporalAttention<B> {
         o: BlockOptions,
         device: &B::Device,
     ) -> Self {
-        let mut feed_forward = FeedForward::new(c, ff_mult, o.compute, device);
-        feed_forward.proj_out = Dense::zeros(ff_mult * c, c, device).with_compute(o.compute);
+        let mut feed_forward = FeedForward::new(c, ff_mult, o.kernels.compute, device);
+        feed_forward.proj_out = Dense::zeros(ff_mult * c, c, device).with_compute(o.kernels.compute);
         Self {
             norm: layer_norm(c, device),
-            proj_in: Dense::new(c, c, true, device).with_compute(o.compute),
+            proj_in: Dense::new(c, c, true, device).with_compute(o.kernels.compute),
             position: burn::nn::Initializer::Normal { mean: 0.0, std: 0.02 }.init([frames, c], device),
-            attention: Attention::new(c, c, heads, o.compute, device),
-            proj_out: Dense::zeros(c, c, device).with_compute(o.compute),
+            attention: Attention::new(c, c, heads, o.kernels.compute, device),
+            proj_out: Dense::zeros(c, c, device).with_compute(o.kernels.compute),
             norm_ff: layer_norm(c, device),
             feed_forward,
         }

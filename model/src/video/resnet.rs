@@ -6,7 +6,7 @@ use burn::tensor::activation::silu;
 
 use super::{batch_into_frames, frames_into_batch};
 use crate::layers::{
-    Compute, Conv2d, ConvMode, Dense, GroupNorm, NormMode, TemporalConv, conv_params, dense_params,
+    Conv2d, Dense, GroupNorm, Kernels, NormMode, TemporalConv, conv_params, dense_params,
     temporal_conv_params,
 };
 
@@ -37,19 +37,18 @@ pub struct ResBlock2d<B: Backend> {
 pub struct BlockOptions {
     pub groups: usize,
     pub dropout: f64,
-    pub conv: ConvMode,
-    pub compute: Compute,
-    pub norm: NormMode,
+    pub kernels: Kernels,
 }
 
 impl<B: Backend> ResBlock2d<B> {
     pub fn new(c_in: usize, c_out: usize, c_time: usize, o: BlockOptions, device: &B::Device) -> Self {
-        let conv = |i, k: usize| Conv2d::new(i, c_out, k, 1, device).with_mode(o.conv, o.compute);
+        let conv =
+            |i, k: usize| Conv2d::new(i, c_out, k, 1, device).with_mode(o.kernels.conv, o.kernels.compute);
         Self {
-            norm1: group_norm(o.groups, c_in, o.norm, device),
+            norm1: group_norm(o.groups, c_in, o.kernels.norm, device),
             conv1: conv(c_in, 3),
-            time: Dense::new(c_time, c_out, true, device).with_compute(o.compute),
-            norm2: group_norm(o.groups, c_out, o.norm, device),
+            time: Dense::new(c_time, c_out, true, device).with_compute(o.kernels.compute),
+            norm2: group_norm(o.groups, c_out, o.kernels.norm, device),
             dropout: DropoutConfig::new(o.dropout).init(),
             conv2: conv(c_out, 3).zeroed(),
             skip: (c_in != c_out).then(|| conv(c_in, 1)),
@@ -85,12 +84,12 @@ impl<B: Backend> TemporalConvBlock<B> {
         let convs = (0..depth)
             .map(|i| {
                 let mut conv = TemporalConv::new(c, c, i + 1 == depth, device);
-                conv.mode = o.conv;
-                conv.compute = o.compute;
+                conv.mode = o.kernels.conv;
+                conv.compute = o.kernels.compute;
                 conv
             })
             .collect();
-        Self { norms: (0..depth).map(|_| group_norm(o.groups, c, o.norm, device)).collect(), convs }
+        Self { norms: (0..depth).map(|_| group_norm(o.groups, c, o.kernels.norm, device)).collect(), convs }
     }
 
     /// # Shapes

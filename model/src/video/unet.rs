@@ -20,7 +20,7 @@ use super::resnet::{
     temporal_block_flops, temporal_block_params,
 };
 use super::{batch_into_frames, frames_into_batch, timestep_embedding, upsample2x};
-use crate::layers::{Compute, Conv2d, ConvMode, Dense, GroupNorm, NormMode, conv_params, dense_params};
+use crate::layers::{Conv2d, Dense, GroupNorm, Kernels, conv_params, dense_params};
 
 /// Configuration of the UNet; field names are final once a checkpoint is saved.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -46,12 +46,9 @@ pub struct UNet3dConfig {
     /// Convolutions per temporal block.
     pub temporal_convs: usize,
     pub dropout: f64,
-    #[serde(default)]
-    pub conv: ConvMode,
-    #[serde(default)]
-    pub compute: Compute,
-    #[serde(default)]
-    pub norm: NormMode,
+    /// The implementation of each heavy operation (`conv`, `compute`, `norm` in the JSON).
+    #[serde(flatten)]
+    pub kernels: Kernels,
 }
 
 /// Divides the condition tokens by one running estimate of their root mean square (batch norm's
@@ -220,13 +217,7 @@ impl UNet3dConfig {
     }
 
     fn options(&self) -> BlockOptions {
-        BlockOptions {
-            groups: self.norm_groups,
-            dropout: self.dropout,
-            conv: self.conv,
-            compute: self.compute,
-            norm: self.norm,
-        }
+        BlockOptions { groups: self.norm_groups, dropout: self.dropout, kernels: self.kernels }
     }
 
     fn layer<B: Backend>(&self, p: LayerPlan, device: &B::Device) -> Layer<B> {
@@ -338,7 +329,7 @@ impl UNet3dConfig {
         let t = self.time_dim();
         let b = self.base_channels;
         let o = self.options();
-        let conv = |i, c, k, s| Conv2d::new(i, c, k, s, device).with_mode(o.conv, o.compute);
+        let conv = |i, c, k, s| Conv2d::new(i, c, k, s, device).with_mode(o.kernels.conv, o.kernels.compute);
         let level = |(layers, resample): &(Vec<LayerPlan>, bool), up: bool| {
             let c = layers.last().expect("a layer").c_out;
             Level {
@@ -352,8 +343,8 @@ impl UNet3dConfig {
             time_embed: vec![Dense::new(b, t, true, device), Dense::new(t, t, true, device)],
             cond_scale: TokenScale::new(device),
             cond_embed: vec![
-                Dense::new(self.cond_dim, 4 * self.cond_dim, true, device).with_compute(o.compute),
-                Dense::new(4 * self.cond_dim, self.cond_dim, true, device).with_compute(o.compute),
+                Dense::new(self.cond_dim, 4 * self.cond_dim, true, device).with_compute(o.kernels.compute),
+                Dense::new(4 * self.cond_dim, self.cond_dim, true, device).with_compute(o.kernels.compute),
             ],
             cond_position: burn::nn::Initializer::Normal { mean: 0.0, std: 0.02 }
                 .init([self.cond_tokens, self.cond_dim], device),
@@ -361,7 +352,7 @@ impl UNet3dConfig {
             down: plan.down.iter().map(|l| level(l, false)).collect(),
             mid: vec![self.layer(mid, device), self.layer(LayerPlan { attention: false, ..mid }, device)],
             up: plan.up.iter().map(|l| level(l, true)).collect(),
-            norm_out: group_norm(self.norm_groups, b, self.norm, device),
+            norm_out: group_norm(self.norm_groups, b, self.kernels.norm, device),
             conv_out: conv(b, 3, 3, 1).zeroed(),
             frames: self.frames,
             base_channels: b,
@@ -469,9 +460,7 @@ mod tests {
             ff_mult: 2,
             temporal_convs: 2,
             dropout: 0.0,
-            conv: ConvMode::Native,
-            compute: Compute::F32,
-            norm: NormMode::Matmul,
+            kernels: Kernels::default(),
         }
     }
 

@@ -76,7 +76,7 @@ pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
             let tf = r.tflops.map_or("-".into(), |t| format!("{t:.3}"));
             println!(
                 "| {} | {} | {:?} | {:?} | {:?} | {} | {} | {:.2} | {tf} |",
-                r.preset, r.device, r.conv, r.compute, r.norm, r.what, r.batch, r.ms
+                r.preset, r.device, r.kernels.conv, r.kernels.compute, r.kernels.norm, r.what, r.batch, r.ms
             );
         }
     }

@@ -12,7 +12,7 @@ use burn::prelude::*;
 use burn::tensor::backend::AutodiffBackend;
 use model::config::SimulatorConfig;
 use model::diffusion::{Noise, SamplerConfig, Schedule};
-use model::layers::{Compute, ConvMode, Kernels, NormMode};
+use model::layers::Kernels;
 use model::simulator::{Batch, Simulator};
 use model::training::{OptimConfig, Trainer};
 use serde::{Deserialize, Serialize};
@@ -32,9 +32,8 @@ pub struct Row {
     pub ms: f64,
     /// Counted FLOPs over the median time, when the FLOPs are counted.
     pub tflops: Option<f64>,
-    pub conv: ConvMode,
-    pub compute: Compute,
-    pub norm: NormMode,
+    #[serde(flatten)]
+    pub kernels: Kernels,
 }
 
 pub struct ModelBench {
@@ -60,9 +59,7 @@ impl OnAutodiff for ModelBench {
             batch,
             ms,
             tflops: flops.map(|f| f as f64 / (ms / 1e3) / 1e12),
-            conv: self.kernels.conv,
-            compute: self.kernels.compute,
-            norm: self.kernels.norm,
+            kernels: self.kernels,
         };
         let mut rows = Vec::new();
         let sim: Simulator<Inner<AB>> = cfg.init(&device);
