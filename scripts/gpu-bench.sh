@@ -52,8 +52,12 @@ pack() {
 step() { # name, seconds, command... (TAG= prefixes the names, to run two bundles in one call)
   local name=${TAG:-}$1 limit=$2; shift 2
   echo "== $name"; local t0=$SECONDS k0; k0=$(wc -l < $W/compile.log 2>/dev/null || echo 0)
+  # GPU memory in use, sampled every 100 ms while the step runs (CubeCL's pools keep what they
+  # reserved, so the peak is the step's high-water mark).
+  nvidia-smi --query-gpu=memory.used --format=csv,noheader,nounits -lms 100 > "$W/$name.mem" & local smi=$!
   timeout "$limit" "$@" > "$W/$name.json" 2> "$W/$name.log"; local rc=$?
-  echo "   rc=$rc in $((SECONDS - t0)) s, kernels compiled: $(( $(wc -l < $W/compile.log 2>/dev/null || echo 0) - k0 ))"
+  kill $smi 2>/dev/null; wait $smi 2>/dev/null
+  echo "   rc=$rc in $((SECONDS - t0)) s, kernels compiled: $(( $(wc -l < $W/compile.log 2>/dev/null || echo 0) - k0 )), peak GPU memory $(sort -n "$W/$name.mem" | tail -1) MiB"
   grep -v '^\s*$' "$W/$name.log" | tail -n 4; pack
 }
 for what in "$@"; do
@@ -64,9 +68,13 @@ for what in "$@"; do
     tiny) step burn-tiny 90 $B bench model --preset tiny --device cuda --json --repeats 5 ;;
     paper) step burn-paper-gemm-bf16 240 $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1,16 --train-batch 0 --repeats 5 ;;
     train) step burn-paper-train 240 $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1 --clip-steps 10 --train-batch 18 --repeats 3 ;;
+    train-mem) # training memory and speed against batch, with and without balanced checkpointing
+      for ck in ${CKPT:-none balanced}; do for b in ${BATCHES:-2 4 8}; do
+        step burn-train-$ck-b$b 200 $B bench model --preset paper --device cuda --json --batch 1 --clip-steps 0 --train-batch $b --repeats 3 --checkpointing $ck
+      done; done ;;
     train8) step burn-paper-train8 200 $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1 --clip-steps 10 --train-batch 8 --repeats 3 ;;
     train-run) # issue 6: a short real training run of the paper preset; samples and loss curve come back.
-      step train-run 560 $B quickstart --preset paper --device cuda --config configs/paper-gpu-short.toml --data /tmp/synth --runs /tmp/runs
+      step train-run 560 $B quickstart --preset paper --device cuda --config configs/paper-gpu-short.toml --data /tmp/synth --runs /tmp/runs --checkpointing ${CKPT:-none}
       mkdir -p "$W/train-run" && cp -r /tmp/runs/paper/loss.csv /tmp/runs/paper/loss.png /tmp/runs/paper/samples "$W/train-run/"; pack ;;
     # Short variants for a call with little device time left.
     paper-quick) step burn-paper-quick 240 $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1,16 --clip-steps 20 --train-batch 0 --repeats 3 ;;

@@ -68,6 +68,28 @@ pub trait OnAutodiffDevices {
 #[error("device `{0}` needs a build with `--features cuda`; this `mmsim` was built for the CPU only")]
 pub struct NoCuda(pub DeviceSpec);
 
+/// What burn's autodiff keeps for the backward pass.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum Checkpointing {
+    /// Every intermediate result the backward pass needs.
+    #[default]
+    None,
+    /// burn's balanced checkpointing: the results of memory-bound operations (element-wise
+    /// ops, normalisation, softmax) are recomputed in the backward pass instead of kept.
+    Balanced,
+}
+
+/// Training on a device.
+#[derive(Debug, thiserror::Error)]
+pub enum AutodiffError {
+    #[error(transparent)]
+    NoCuda(#[from] NoCuda),
+    #[error(
+        "`--checkpointing balanced` is built for CUDA devices only (the CPU trains the small presets, and a second autodiff backend would double the CPU build of the training code)"
+    )]
+    CheckpointingOnCpu,
+}
+
 /// burn-cuda compiles each kernel through NVRTC on first use, and autotune compiles every
 /// candidate of each new problem: the `paper` model needs about 700 kernels, some 20 minutes of
 /// compilation. CubeCL keeps autotune results on disk but compiled kernels only when told to:
@@ -104,13 +126,24 @@ pub fn dispatch<W: OnBackend>(spec: DeviceSpec, work: W) -> Result<W::Output, No
     }
 }
 
-pub fn dispatch_autodiff<W: OnAutodiff>(spec: DeviceSpec, work: W) -> Result<W::Output, NoCuda> {
-    match spec {
-        DeviceSpec::Cpu => Ok(work.run::<Autodiff<Cpu>>(Default::default())),
+pub fn dispatch_autodiff<W: OnAutodiff>(
+    spec: DeviceSpec,
+    checkpointing: Checkpointing,
+    work: W,
+) -> Result<W::Output, AutodiffError> {
+    match (spec, checkpointing) {
+        (DeviceSpec::Cpu, Checkpointing::None) => Ok(work.run::<Autodiff<Cpu>>(Default::default())),
+        (DeviceSpec::Cpu, Checkpointing::Balanced) => Err(AutodiffError::CheckpointingOnCpu),
         #[cfg(feature = "cuda")]
-        DeviceSpec::Cuda(n) => Ok(work.run::<Autodiff<Gpu>>(cuda_device(n))),
+        (DeviceSpec::Cuda(n), Checkpointing::None) => Ok(work.run::<Autodiff<Gpu>>(cuda_device(n))),
+        #[cfg(feature = "cuda")]
+        (DeviceSpec::Cuda(n), Checkpointing::Balanced) => {
+            Ok(work.run::<Autodiff<Gpu, burn::backend::autodiff::checkpoint::strategy::BalancedCheckpointing>>(
+                cuda_device(n),
+            ))
+        }
         #[cfg(not(feature = "cuda"))]
-        DeviceSpec::Cuda(_) => Err(NoCuda(spec)),
+        (DeviceSpec::Cuda(_), _) => Err(NoCuda(spec).into()),
     }
 }
 

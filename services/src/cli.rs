@@ -4,6 +4,8 @@ use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
+use crate::backend::Checkpointing;
+
 /// mmsim: a multisensory action-conditioned video world simulator.
 ///
 /// From a few past first-person frames plus hand pose, body pose, muscle EMG and hand force, it
@@ -326,6 +328,10 @@ pub struct TrainArgs {
     /// split evenly; the learning rate applies to it unchanged.
     #[arg(long, value_delimiter = ',', conflicts_with = "device")]
     pub devices: Vec<String>,
+    /// What the backward pass keeps: `balanced` recomputes memory-bound results instead
+    /// (less GPU memory, some recomputation; CUDA only)
+    #[arg(long, value_enum, default_value_t)]
+    pub checkpointing: Checkpointing,
 }
 
 #[derive(Debug, Args)]
@@ -428,6 +434,9 @@ pub struct QuickstartArgs {
     /// `cpu`, `cuda` or `cuda:N`
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// What the training's backward pass keeps (`mmsim train --checkpointing`)
+    #[arg(long, value_enum, default_value_t)]
+    pub checkpointing: Checkpointing,
 }
 
 #[derive(Debug, Args)]
@@ -468,6 +477,10 @@ pub struct BenchModelArgs {
     /// `matmul` or `reduce` group-norm sums (default: the device's fast choice)
     #[arg(long)]
     pub norm: Option<String>,
+    /// What the training step's backward pass keeps (`balanced`: recompute memory-bound results;
+    /// CUDA only)
+    #[arg(long, value_enum, default_value_t)]
+    pub checkpointing: Checkpointing,
     #[arg(long, default_value_t = 10)]
     pub repeats: usize,
     /// Print JSON

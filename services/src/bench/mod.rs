@@ -66,7 +66,7 @@ pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
         clip_steps: args.clip_steps,
         repeats: args.repeats.max(1),
     };
-    let rows = dispatch_autodiff(device, job)??;
+    let rows = dispatch_autodiff(device, args.checkpointing, job)??;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&rows)?);
     } else {

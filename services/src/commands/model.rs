@@ -6,7 +6,7 @@ use anyhow::{Result, anyhow};
 use model::config::SimulatorConfig;
 use model::frame_encoder::LatentSpread;
 
-use crate::backend::{DeviceSpec, dispatch_autodiff};
+use crate::backend::{Checkpointing, DeviceSpec, dispatch_autodiff};
 use crate::cli::{ModelInfoArgs, QuickstartArgs, TrainArgs, TrainFramesArgs};
 use crate::train::{FramesJob, TrainJob, read_config};
 
@@ -29,7 +29,7 @@ pub fn train_frames(args: TrainFramesArgs) -> Result<ExitCode> {
         seed: args.seed,
         progress: progress(),
     };
-    let r = dispatch_autodiff(device(&args.device)?, job)??;
+    let r = dispatch_autodiff(device(&args.device)?, Checkpointing::None, job)??;
     let z = r.spread;
     println!(
         "frame encoder: reconstruction loss {:.4} → {:.4}; z_x rms {:.3}, spread {:.3}, frame-to-frame change {:.3}; written to {}",
@@ -63,11 +63,15 @@ pub fn train(args: TrainArgs) -> Result<ExitCode> {
         progress: progress(),
     };
     let history = if job.devices.len() > 1 {
+        anyhow::ensure!(
+            args.checkpointing == Checkpointing::None,
+            "`--checkpointing` is not implemented for several devices yet"
+        );
         let specs = job.devices.clone();
         crate::backend::dispatch_autodiff_devices(&specs, job)??
     } else {
         let spec = job.devices.first().copied().unwrap_or(job.device);
-        dispatch_autodiff(spec, TrainJob { device: spec, ..job })??
+        dispatch_autodiff(spec, args.checkpointing, TrainJob { device: spec, ..job })??
     };
     if let (Some(first), Some(last)) = (history.first(), history.last()) {
         println!(
@@ -202,6 +206,8 @@ pub fn quickstart(args: QuickstartArgs) -> Result<ExitCode> {
             "--resume".into(),
             "--device".into(),
             args.device.clone(),
+            "--checkpointing".into(),
+            clap::ValueEnum::to_possible_value(&args.checkpointing).expect("named").get_name().into(),
         ],
     )?;
     eprintln!("==> ready: `mmsim up` runs the simulator on `{}` with `{}`", clips.display(), ckpt.display());
