@@ -9,7 +9,7 @@
 //! input concatenated on channels, multiplied by the `[O, 9C]` weight), which takes burn's much
 //! faster matmul path on the GPU.
 
-use burn::module::Param;
+use burn::module::{ModuleMapper, Param};
 use burn::nn::Initializer;
 use burn::prelude::*;
 use burn::tensor::{DType, FloatDType};
@@ -40,6 +40,41 @@ impl Compute {
             Compute::F32 => x,
             Compute::Bf16 => x.cast(FloatDType::F32),
         }
+    }
+}
+
+/// `module` with the weights of its [`Dense`], [`Conv2d`] and [`TemporalConv`] layers stored in
+/// `compute`'s dtype, for inference: otherwise every forward pass casts each of them again (a
+/// third of a bf16 denoising step's casts). Biases stay f32, like the results they are added
+/// to. Only for modules whose layers all compute in `compute`, and not for training: the
+/// optimiser keeps f32 master weights.
+pub fn weights_in_compute_dtype<B: Backend, M: Module<B>>(module: M, compute: Compute) -> M {
+    match compute {
+        Compute::F32 => module,
+        Compute::Bf16 => module.map(&mut CastWeights(Vec::new())),
+    }
+}
+
+/// The (field, container type) path of the parameter being mapped.
+struct CastWeights(Vec<(String, String)>);
+
+impl<B: Backend> ModuleMapper<B> for CastWeights {
+    fn enter_module(&mut self, name: &str, container: &str) {
+        self.0.push((name.to_string(), container.to_string()));
+    }
+    fn exit_module(&mut self, _: &str, _: &str) {
+        self.0.pop();
+    }
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<B, D>>) -> Param<Tensor<B, D>> {
+        let layer_weight = self.0.last().is_some_and(|(field, container)| {
+            field == "weight"
+                && matches!(container.as_str(), "Struct:Dense" | "Struct:Conv2d" | "Struct:TemporalConv")
+        });
+        if !layer_weight {
+            return param;
+        }
+        let (id, w, mapper) = param.consume();
+        Param::from_mapped_value(id, w.cast(FloatDType::BF16), mapper)
     }
 }
 
@@ -503,9 +538,11 @@ mod tests {
         for (dims, groups) in [([2, 6, 3, 5], 3), ([2, 8, 64, 64], 2)] {
             let x = Tensor::<TestBackend, 4>::random(dims, Distribution::Normal(1.0, 2.0), &device);
             let c = dims[1];
-            let burns = burn::nn::GroupNormConfig::new(groups, c).init::<TestBackend>(&device).forward(x.clone());
+            let burns =
+                burn::nn::GroupNormConfig::new(groups, c).init::<TestBackend>(&device).forward(x.clone());
             for mode in [NormMode::Matmul, NormMode::Reduce] {
-                let ours = GroupNorm::<TestBackend>::new(groups, c, &device).with_mode(mode).forward(x.clone());
+                let ours =
+                    GroupNorm::<TestBackend>::new(groups, c, &device).with_mode(mode).forward(x.clone());
                 let err = (ours - burns.clone()).abs().max().into_scalar();
                 assert!(err < 1e-4, "{dims:?} {mode:?}: {err}");
             }
@@ -519,7 +556,11 @@ mod tests {
         let err = (row_sum(x.clone()) - x.clone().sum_dim(1)).abs().max().into_scalar();
         assert!(err < 1e-2, "{err}");
         let odd = Tensor::<TestBackend, 2>::random([2, 999], Distribution::Default, &device);
-        assert_eq!(row_sum(odd.clone()).into_data(), odd.sum_dim(1).into_data(), "odd rows are summed directly");
+        assert_eq!(
+            row_sum(odd.clone()).into_data(),
+            odd.sum_dim(1).into_data(),
+            "odd rows are summed directly"
+        );
     }
 
     #[test]

@@ -137,11 +137,10 @@ pub fn dispatch_autodiff<W: OnAutodiff>(
         #[cfg(feature = "cuda")]
         (DeviceSpec::Cuda(n), Checkpointing::None) => Ok(work.run::<Autodiff<Gpu>>(cuda_device(n))),
         #[cfg(feature = "cuda")]
-        (DeviceSpec::Cuda(n), Checkpointing::Balanced) => {
-            Ok(work.run::<Autodiff<Gpu, burn::backend::autodiff::checkpoint::strategy::BalancedCheckpointing>>(
+        (DeviceSpec::Cuda(n), Checkpointing::Balanced) => Ok(work
+            .run::<Autodiff<Gpu, burn::backend::autodiff::checkpoint::strategy::BalancedCheckpointing>>(
                 cuda_device(n),
-            ))
-        }
+            )),
         #[cfg(not(feature = "cuda"))]
         (DeviceSpec::Cuda(_), _) => Err(NoCuda(spec).into()),
     }
