@@ -246,6 +246,9 @@ impl<B: Backend> Conv2d<B> {
         y + per_item(self.bias.val(), n).reshape([n, o, 1, 1])
     }
 
+    /// The convolution as one 2D product, `[O, K] @ [K, N·Ho·Wo]` with `K = 9C` (or `C` for
+    /// 1x1): a product broadcast over the batch, `[1, O, K] @ [N, K, Ho·Wo]`, ran at 11-12
+    /// TFLOP/s on an H100 in burn-cuda's fixed-kernel build.
     fn forward_gemm(&self, x: Tensor<B, 4>) -> Tensor<B, 4> {
         let [n, c, h, w] = x.dims();
         let [o, _, k, _] = self.weight.dims();
@@ -255,31 +258,32 @@ impl<B: Backend> Conv2d<B> {
         let weight = self.weight.val();
         let (cols, weight) = if k == 1 {
             let cols = if s == 1 { x } else { x.slice(s![.., .., 0..h;2, 0..w;2]) };
-            (cols.reshape([n, c, ho * wo]), weight.reshape([1, o, c]))
+            (cols.swap_dims(0, 1).reshape([c, n * ho * wo]), weight.reshape([o, c]))
         } else if !B::ad_enabled(&x.device()) {
             // Without autodiff: the 3x3 windows of the padded input as a strided view, `[N, C,
-            // Ho, Wo, 3, 3]`, laid out as `[N, 9C]` by one copy. (burn's unfold backward walks
-            // the windows one by one, so training takes the concatenation below.)
+            // Ho, Wo, 3, 3]`, laid out as `[9C, N·Ho·Wo]` by one copy. (burn's unfold backward
+            // walks the windows one by one, so training takes the concatenation below.)
             let xp = pad_zeros(x, [(0, 0), (0, 0), (1, 1), (1, 1)]);
             let windows: Tensor<B, 6> = xp.unfold::<5, _>(2, 3, s).unfold(3, 3, s);
-            let cols = windows.permute([0, 1, 4, 5, 2, 3]).reshape([n, 9 * c, ho * wo]);
+            let cols = windows.permute([1, 4, 5, 0, 2, 3]).reshape([9 * c, n * ho * wo]);
             // [O, C, 3, 3] as [O, 9C]: channels outer, (dy, dx) inner, as in the view.
-            (cols, weight.reshape([1, o, 9 * c]))
+            (cols, weight.reshape([o, 9 * c]))
         } else {
             let xp = pad_zeros(x, [(0, 0), (0, 0), (1, 1), (1, 1)]);
             let mut views = Vec::with_capacity(9);
             for dy in 0..3 {
                 for dx in 0..3 {
                     let v = xp.clone().slice(s![.., .., dy..dy + h, dx..dx + w]);
-                    views.push(if s == 1 { v } else { v.slice(s![.., .., 0..h;2, 0..w;2]) });
+                    let v = if s == 1 { v } else { v.slice(s![.., .., 0..h;2, 0..w;2]) };
+                    views.push(v.swap_dims(0, 1));
                 }
             }
-            // The nine views on channels, (dy, dx) outer and channels inner, as the weight.
-            let cols = Tensor::cat(views, 1).reshape([n, 9 * c, ho * wo]);
-            (cols, weight.permute([0, 2, 3, 1]).reshape([1, o, 9 * c]))
+            // The nine views, (dy, dx) outer and channels inner, as the weight.
+            let cols = Tensor::cat(views, 0).reshape([9 * c, n * ho * wo]);
+            (cols, weight.permute([0, 2, 3, 1]).reshape([o, 9 * c]))
         };
-        let y = self.compute.cast(weight).matmul(cols);
-        self.compute.output(y).reshape([n, o, ho, wo])
+        let y = self.compute.output(self.compute.cast(weight).matmul(cols));
+        y.reshape([o, n, ho, wo]).swap_dims(0, 1)
     }
 }
 
@@ -326,10 +330,11 @@ impl<B: Backend> TemporalConv<B> {
         } else {
             xp.unfold::<6, _>(1, 3, 1).permute([0, 1, 5, 2, 3, 4])
         };
-        let cols = shifted.reshape([b * t, 3 * c, h * w]);
-        let weight = self.weight.val().permute([0, 2, 1]).reshape([1, o, 3 * c]);
-        let y = self.compute.cast(weight).matmul(cols);
-        let y = self.compute.output(y).reshape([b, t, o, h, w]);
+        // One 2D product, [O, 3C] @ [3C, B·T·H·W], as in `Conv2d`.
+        let cols = shifted.permute([2, 3, 0, 1, 4, 5]).reshape([3 * c, b * t * h * w]);
+        let weight = self.weight.val().permute([0, 2, 1]).reshape([o, 3 * c]);
+        let y = self.compute.output(self.compute.cast(weight).matmul(cols));
+        let y = y.reshape([o, b, t, h, w]).permute([1, 2, 0, 3, 4]);
         y + per_item(self.bias.val(), b * t).reshape([b, t, o, 1, 1])
     }
 }
