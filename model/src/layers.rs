@@ -9,7 +9,7 @@
 //! input concatenated on channels, multiplied by the `[O, 9C]` weight), which takes burn's much
 //! faster matmul path on the GPU.
 
-use burn::module::{ModuleMapper, Param};
+use burn::module::Param;
 use burn::nn::Initializer;
 use burn::prelude::*;
 use burn::tensor::{DType, FloatDType};
@@ -40,41 +40,6 @@ impl Compute {
             Compute::F32 => x,
             Compute::Bf16 => x.cast(FloatDType::F32),
         }
-    }
-}
-
-/// `module` with the weights of its [`Dense`], [`Conv2d`] and [`TemporalConv`] layers stored in
-/// `compute`'s dtype, for inference: otherwise every forward pass casts each of them again (a
-/// third of a bf16 denoising step's casts). Biases stay f32, like the results they are added
-/// to. Only for modules whose layers all compute in `compute`, and not for training: the
-/// optimiser keeps f32 master weights.
-pub fn weights_in_compute_dtype<B: Backend, M: Module<B>>(module: M, compute: Compute) -> M {
-    match compute {
-        Compute::F32 => module,
-        Compute::Bf16 => module.map(&mut CastWeights(Vec::new())),
-    }
-}
-
-/// The (field, container type) path of the parameter being mapped.
-struct CastWeights(Vec<(String, String)>);
-
-impl<B: Backend> ModuleMapper<B> for CastWeights {
-    fn enter_module(&mut self, name: &str, container: &str) {
-        self.0.push((name.to_string(), container.to_string()));
-    }
-    fn exit_module(&mut self, _: &str, _: &str) {
-        self.0.pop();
-    }
-    fn map_float<const D: usize>(&mut self, param: Param<Tensor<B, D>>) -> Param<Tensor<B, D>> {
-        let layer_weight = self.0.last().is_some_and(|(field, container)| {
-            field == "weight"
-                && matches!(container.as_str(), "Struct:Dense" | "Struct:Conv2d" | "Struct:TemporalConv")
-        });
-        if !layer_weight {
-            return param;
-        }
-        let (id, w, mapper) = param.consume();
-        Param::from_mapped_value(id, w.cast(FloatDType::BF16), mapper)
     }
 }
 

@@ -477,10 +477,6 @@ pub struct BenchModelArgs {
     /// `matmul` or `reduce` group-norm sums (default: the device's fast choice)
     #[arg(long)]
     pub norm: Option<String>,
-    /// Keep the sampling model's weights in f32 and cast them at each use (default: stored once
-    /// in the compute dtype)
-    #[arg(long)]
-    pub f32_weights: bool,
     /// What the training step's backward pass keeps (`balanced`: recompute memory-bound results;
     /// CUDA only)
     #[arg(long, value_enum, default_value_t)]

@@ -20,9 +20,7 @@ use super::resnet::{
     temporal_block_flops, temporal_block_params,
 };
 use super::{batch_into_frames, frames_into_batch, timestep_embedding, upsample2x};
-use crate::layers::{
-    Compute, Conv2d, Dense, GroupNorm, Kernels, conv_params, dense_params, weights_in_compute_dtype,
-};
+use crate::layers::{Conv2d, Dense, GroupNorm, Kernels, conv_params, dense_params};
 
 /// Configuration of the UNet; field names are final once a checkpoint is saved.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -383,13 +381,6 @@ impl<B: Backend> Layer<B> {
 }
 
 impl<B: Backend> UNet3d<B> {
-    /// The UNet for sampling: its matrix weights stored once in `compute`'s dtype
-    /// ([`weights_in_compute_dtype`]), but for the time embedding's, which computes in f32.
-    pub fn for_sampling(self, compute: Compute) -> Self {
-        let time_embed = self.time_embed.clone();
-        Self { time_embed, ..weights_in_compute_dtype(self, compute) }
-    }
-
     /// Predicts `v` for the noisy target frames.
     ///
     /// # Shapes
@@ -487,24 +478,6 @@ mod tests {
             Tensor::random([2, 3, 2, 12], Distribution::Normal(0.0, 1.0), &d),
         );
         assert_eq!(v.dims(), [2, 3, 3, 16, 16]);
-    }
-
-    #[test]
-    fn bf16_weights_stored_once_give_the_same_step() {
-        let mut cfg = tiny();
-        cfg.kernels = Kernels { compute: Compute::Bf16, ..Kernels::default() };
-        let d = Default::default();
-        let unet = cfg.init::<TestBackend>(&d);
-        let n = |s: [usize; 5]| Tensor::<TestBackend, 5>::random(s, Distribution::Normal(0.0, 1.0), &d);
-        let (x, ctx) = (n([1, 3, 3, 16, 16]), n([1, 2, 3, 16, 16]));
-        let cond = Tensor::random([1, 3, 2, 12], Distribution::Normal(0.0, 1.0), &d);
-        let t = || Tensor::from_floats([250.0], &d);
-        let before = unet.forward(x.clone(), ctx.clone(), t(), cond.clone());
-        let stored = unet.for_sampling(cfg.kernels.compute);
-        assert_eq!(stored.conv_in.weight.val().dtype(), burn::tensor::DType::BF16);
-        assert_eq!(stored.conv_in.bias.val().dtype(), burn::tensor::DType::F32);
-        let after = stored.forward(x, ctx, t(), cond);
-        assert_eq!(before.into_data(), after.into_data());
     }
 
     #[test]

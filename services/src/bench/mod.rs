@@ -61,7 +61,6 @@ pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
         preset: args.preset,
         device,
         kernels,
-        f32_weights: args.f32_weights,
         batches: if args.batch.is_empty() { if gpu { vec![1, 16] } else { vec![1, 4] } } else { args.batch },
         train_batch: args.train_batch.unwrap_or(if gpu { 18 } else { 4 }),
         clip_steps: args.clip_steps,

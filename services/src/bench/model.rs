@@ -40,8 +40,6 @@ pub struct ModelBench {
     pub preset: String,
     pub device: DeviceSpec,
     pub kernels: Kernels,
-    /// Cast the f32 weights at each use instead of storing them in the compute dtype.
-    pub f32_weights: bool,
     pub batches: Vec<usize>,
     pub train_batch: usize,
     pub clip_steps: Vec<usize>,
@@ -64,10 +62,7 @@ impl OnAutodiff for ModelBench {
             kernels: self.kernels,
         };
         let mut rows = Vec::new();
-        let mut sim: Simulator<Inner<AB>> = cfg.init(&device);
-        if !self.f32_weights {
-            sim.unet = sim.unet.for_sampling(cfg.unet.kernels.compute);
-        }
+        let sim: Simulator<Inner<AB>> = cfg.init(&device);
         let schedule = Schedule::cosine(cfg.diffusion.timesteps);
         for &b in &self.batches {
             let batch = Batch::<Inner<AB>>::random(&cfg, b, &device);

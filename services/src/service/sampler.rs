@@ -64,7 +64,6 @@ impl OnBackend for Job<'_> {
             .with_kernels(crate::backend::fast_settings(self.spec));
         let unet = checkpoint::load_module(cfg.unet.init::<B>(&device), &dir.join(Part::Unet.file_name()))
             .map_err(fail)?;
-        let unet = unet.for_sampling(cfg.unet.kernels.compute);
         let (inputs, mut outputs) = ctx.ports()?;
         let condition_input = inputs
             .subs
