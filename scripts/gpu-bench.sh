@@ -74,7 +74,7 @@ for what in "$@"; do
       done; done ;;
     train8) step burn-paper-train8 200 $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1 --clip-steps 10 --train-batch 8 --repeats 3 ;;
     train-run) # issue 6: a short real training run of the paper preset; samples and loss curve come back.
-      step train-run ${LIMIT:-560} $B quickstart --preset paper --device cuda --config configs/paper-gpu-short.toml --data /tmp/synth --runs /tmp/runs --checkpointing ${CKPT:-none}
+      step train-run ${LIMIT:-560} $B quickstart --preset paper --device cuda --config configs/paper-gpu-short.toml --data ${DATA:-/tmp/synth} --runs /tmp/runs --checkpointing ${CKPT:-none}
       mkdir -p "$W/train-run" && cp -r /tmp/runs/paper/loss.csv /tmp/runs/paper/loss.png /tmp/runs/paper/samples "$W/train-run/"; pack ;;
     # Short variants for a call with little device time left.
     paper-quick) step burn-paper-quick 240 $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1,16 --clip-steps 20 --train-batch 0 --repeats 3 ;;
