@@ -72,6 +72,8 @@ for what in "$@"; do
       for ck in ${CKPT:-none balanced}; do for b in ${BATCHES:-2 4 8}; do
         step burn-train-$ck-b$b 200 $B bench model --preset paper --device cuda --json --batch 1 --clip-steps 0 --train-batch $b --repeats 3 --checkpointing $ck
       done; done ;;
+    train18) # the paper's batch, two clips at a time (gradient accumulation: 15 GB of autodiff state a clip)
+      step burn-paper-train18-micro2 300 $B bench model --preset paper --device cuda --json --batch 1 --clip-steps 0 --train-batch 18 --micro-batch 2 --repeats 3 ;;
     train8) step burn-paper-train8 200 $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1 --clip-steps 10 --train-batch 8 --repeats 3 ;;
     train-run) # issue 6: a short real training run of the paper preset; samples and loss curve come back.
       step train-run ${LIMIT:-560} $B quickstart --preset paper --device cuda --config configs/paper-gpu-short.toml --data ${DATA:-/tmp/synth} --runs /tmp/runs --checkpointing ${CKPT:-none}

@@ -147,8 +147,8 @@ mod tests {
     use crate::TestBackend;
     use crate::config::SimulatorConfig;
     use crate::diffusion::Noise;
+    use crate::training::tests::relative_difference;
     use burn::backend::Autodiff;
-    use burn::module::{ModuleVisitor, Param};
 
     type AB = Autodiff<TestBackend>;
 
@@ -158,49 +158,6 @@ mod tests {
             frames: flip5(x.frames.clone()),
             signals: x.signals.iter().map(|s| s.clone().flip([0])).collect(),
             present: x.present.clone().flip([0]),
-        }
-    }
-
-    fn cat(a: &Batch<AB>, b: &Batch<AB>) -> Batch<AB> {
-        Batch {
-            frames: Tensor::cat(vec![a.frames.clone(), b.frames.clone()], 0),
-            signals: a
-                .signals
-                .iter()
-                .zip(&b.signals)
-                .map(|(x, y)| Tensor::cat(vec![x.clone(), y.clone()], 0))
-                .collect(),
-            present: Tensor::cat(vec![a.present.clone(), b.present.clone()], 0),
-        }
-    }
-
-    /// `‖a − b‖ / ‖a‖` over every parameter's gradient.
-    struct Compare<'a> {
-        a: &'a GradientsParams,
-        b: &'a GradientsParams,
-        diff2: f64,
-        norm2: f64,
-        count: usize,
-    }
-
-    impl<'a> Compare<'a> {
-        fn relative(model: &Simulator<AB>, a: &'a GradientsParams, b: &'a GradientsParams) -> (f64, usize) {
-            let mut c = Compare { a, b, diff2: 0.0, norm2: 0.0, count: 0 };
-            model.visit(&mut c);
-            ((c.diff2 / c.norm2).sqrt(), c.count)
-        }
-    }
-
-    impl ModuleVisitor<AB> for Compare<'_> {
-        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<AB, D>>) {
-            let (Some(x), Some(y)) =
-                (self.a.get::<TestBackend, D>(param.id), self.b.get::<TestBackend, D>(param.id))
-            else {
-                return;
-            };
-            self.norm2 += x.clone().square().sum().into_scalar().elem::<f64>();
-            self.diff2 += (x - y).square().sum().into_scalar().elem::<f64>();
-            self.count += 1;
         }
     }
 
@@ -231,10 +188,17 @@ mod tests {
             })
             .unwrap();
         let model = &dp.replicas[0].model;
-        let full = model.loss_at(&cat(&a, &b), &schedule, &mut Noise::new(5), &[100, 700, 300, 900]).total;
+        let full = model
+            .loss_at(
+                &Batch::cat(&[a.clone(), b.clone()]),
+                &schedule,
+                &mut Noise::new(5),
+                &[100, 700, 300, 900],
+            )
+            .total;
         let single = GradientsParams::from_grads(full.backward(), model);
         for (i, g) in reduced.iter().enumerate() {
-            let (rel, count) = Compare::relative(model, &single, g);
+            let (rel, count) = relative_difference(model, &single, g);
             eprintln!("replica {i}: {count} gradients, ‖mean − whole‖/‖whole‖ = {rel:e}");
             assert!(count > 50, "replica {i}: only {count} gradients compared");
             assert!(rel < 1e-4, "replica {i}: the averaged gradient is {rel} off the whole batch's");
@@ -244,7 +208,7 @@ mod tests {
             model.loss_at(&a, &schedule, &mut Noise::new(5), &ts_a).total.backward(),
             model,
         );
-        let (rel, _) = Compare::relative(model, &single, &own);
+        let (rel, _) = relative_difference(model, &single, &own);
         eprintln!("one shard alone: {rel:e}");
         assert!(rel > 1e-2, "one shard's gradient already equals the whole batch's ({rel})");
         dp.finish().unwrap();

@@ -59,6 +59,7 @@ impl SimulatorConfig {
 }
 
 /// A training or evaluation batch.
+#[derive(Clone)]
 pub struct Batch<B: Backend> {
     /// `[B, T, 3, H, W]` in [-1, 1].
     pub frames: Tensor<B, 5>,
@@ -82,6 +83,36 @@ impl<B: Backend> Batch<B> {
                 .map(|m| Tensor::random([b, t, m.frame_dim()], Distribution::Normal(0.0, 1.0), device))
                 .collect(),
             present: Tensor::from_bool(TensorData::new(vec![true; b * m], [b, m]), device),
+        }
+    }
+
+    /// Clips in the batch.
+    pub fn len(&self) -> usize {
+        self.frames.dims()[0]
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The batches' clips, in order.
+    pub fn cat(parts: &[Self]) -> Self {
+        let m = parts.first().map_or(0, |p| p.signals.len());
+        Self {
+            frames: Tensor::cat(parts.iter().map(|p| p.frames.clone()).collect(), 0),
+            signals: (0..m)
+                .map(|i| Tensor::cat(parts.iter().map(|p| p.signals[i].clone()).collect(), 0))
+                .collect(),
+            present: Tensor::cat(parts.iter().map(|p| p.present.clone()).collect(), 0),
+        }
+    }
+
+    /// The clips `range` of the batch.
+    pub fn slice(&self, range: std::ops::Range<usize>) -> Self {
+        Self {
+            frames: self.frames.clone().slice(s![range.clone(), .., .., .., ..]),
+            signals: self.signals.iter().map(|x| x.clone().slice(s![range.clone(), .., ..])).collect(),
+            present: self.present.clone().slice(s![range, ..]),
         }
     }
 }

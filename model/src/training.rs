@@ -6,7 +6,7 @@ use std::collections::HashMap;
 
 use burn::module::{AutodiffModule, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::optim::adaptor::OptimizerAdaptor;
-use burn::optim::{Adam, AdamConfig, GradientsParams, Optimizer};
+use burn::optim::{Adam, AdamConfig, GradientsAccumulator, GradientsParams, Optimizer};
 use burn::prelude::*;
 use burn::tensor::backend::AutodiffBackend;
 use rand::{Rng, SeedableRng};
@@ -14,7 +14,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::diffusion::{Noise, Schedule};
-use crate::simulator::{Batch, Simulator};
+use crate::simulator::{Batch, Losses, Simulator};
 
 /// Optimisation settings; a key left out of a configuration file keeps its default.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -37,6 +37,10 @@ pub struct OptimConfig {
     pub modality_dropout: f64,
     /// Chance that every modality is hidden (the no-action case).
     pub all_dropout: f64,
+    /// Gradient accumulation: the batch goes through the model this many clips at a time, for
+    /// the gradient of its mean loss in a micro-batch's memory. Batch statistics (the experts'
+    /// batch norm, the condition-token scale) then come from each micro-batch.
+    pub micro_batch: Option<usize>,
 }
 
 impl Default for OptimConfig {
@@ -52,6 +56,7 @@ impl Default for OptimConfig {
             ema_after: 100,
             modality_dropout: 0.15,
             all_dropout: 0.05,
+            micro_batch: None,
         }
     }
 }
@@ -260,9 +265,8 @@ impl<B: AutodiffBackend> Trainer<B> {
         batch: &Batch<B>,
         reduce: impl FnOnce(GradientsParams) -> Result<GradientsParams, E>,
     ) -> Result<StepLosses, E> {
-        let losses = self.model.loss(batch, &self.schedule, &mut self.noise);
-        let grads = losses.total.backward();
-        let mut grads = reduce(GradientsParams::from_grads(grads, &self.model))?;
+        let (grads, losses) = self.gradients(batch);
+        let mut grads = reduce(grads)?;
         let grad_norm = clip_grad_norm::<B, _>(&mut grads, &self.model, self.cfg.grad_clip);
         let model = self.model.clone();
         self.model = self.optim.step(self.cfg.learning_rate, model, grads);
@@ -274,15 +278,14 @@ impl<B: AutodiffBackend> Trainer<B> {
             let warm = 1.0 - (1.0 + self.ema_updates as f64).powf(-2.0 / 3.0);
             self.ema = ema_update(self.ema.clone(), &self.model.valid(), warm.clamp(0.0, self.cfg.ema_decay));
         }
-        let v = |t: Tensor<B, 1>| t.into_scalar().elem::<f32>();
-        Ok(StepLosses {
-            total: v(losses.total),
-            vdm: v(losses.vdm),
-            ssl: v(losses.ssl),
-            norm: v(losses.norm),
-            align: v(losses.align),
-            grad_norm,
-        })
+        Ok(StepLosses { grad_norm, ..losses })
+    }
+
+    /// The gradients of the batch's mean loss over micro-batches of `cfg.micro_batch` clips.
+    fn gradients(&mut self, batch: &Batch<B>) -> (GradientsParams, StepLosses) {
+        let micro = self.cfg.micro_batch.unwrap_or(usize::MAX);
+        let (model, schedule, noise) = (&self.model, &self.schedule, &mut self.noise);
+        accumulate_gradients(model, batch, micro, |part| model.loss(part, schedule, noise))
     }
 
     /// The EMA model's loss on `batch` at the timesteps `ts`, without a step (for validation),
@@ -301,8 +304,36 @@ impl<B: AutodiffBackend> Trainer<B> {
     }
 }
 
+/// The gradients of `loss`'s mean over `batch`, taken `micro` clips at a time (each part's
+/// mean weighted by its share of the batch), and the weighted losses.
+pub fn accumulate_gradients<B: AutodiffBackend>(
+    model: &Simulator<B>,
+    batch: &Batch<B>,
+    micro: usize,
+    mut loss: impl FnMut(&Batch<B>) -> Losses<B>,
+) -> (GradientsParams, StepLosses) {
+    let n = batch.len();
+    let micro = micro.clamp(1, n);
+    let mut sum = GradientsAccumulator::<Simulator<B>>::new();
+    let mut losses = StepLosses::default();
+    for start in (0..n).step_by(micro) {
+        let part = batch.slice(start..(start + micro).min(n));
+        let share = part.len() as f32 / n as f32;
+        let l = loss(&part);
+        let total = if share < 1.0 { l.total.clone().mul_scalar(share) } else { l.total.clone() };
+        sum.accumulate(model, GradientsParams::from_grads(total.backward(), model));
+        let v = |t: Tensor<B, 1>| share * t.into_scalar().elem::<f32>();
+        losses.total += v(l.total);
+        losses.vdm += v(l.vdm);
+        losses.ssl += v(l.ssl);
+        losses.norm += v(l.norm);
+        losses.align += v(l.align);
+    }
+    (sum.grads(), losses)
+}
+
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::TestBackend;
     use crate::config::SimulatorConfig;
@@ -313,6 +344,72 @@ mod tests {
     fn batch<Bk: Backend>(cfg: &SimulatorConfig, b: usize, device: &Device<Bk>) -> Batch<Bk> {
         Bk::seed(device, 11);
         Batch::random(cfg, b, device)
+    }
+
+    /// `‖a − b‖ / ‖a‖` over every parameter's gradient, and how many were compared.
+    pub(crate) fn relative_difference(
+        model: &Simulator<AB>,
+        a: &GradientsParams,
+        b: &GradientsParams,
+    ) -> (f64, usize) {
+        struct Compare<'a> {
+            a: &'a GradientsParams,
+            b: &'a GradientsParams,
+            diff2: f64,
+            norm2: f64,
+            count: usize,
+        }
+        impl ModuleVisitor<AB> for Compare<'_> {
+            fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<AB, D>>) {
+                let (Some(x), Some(y)) =
+                    (self.a.get::<TestBackend, D>(param.id), self.b.get::<TestBackend, D>(param.id))
+                else {
+                    return;
+                };
+                self.norm2 += x.clone().square().sum().into_scalar().elem::<f64>();
+                self.diff2 += (x - y).square().sum().into_scalar().elem::<f64>();
+                self.count += 1;
+            }
+        }
+        let mut c = Compare { a, b, diff2: 0.0, norm2: 0.0, count: 0 };
+        model.visit(&mut c);
+        ((c.diff2 / c.norm2).sqrt(), c.count)
+    }
+
+    #[test]
+    fn micro_batches_give_the_gradient_of_the_whole_batch() {
+        let device = Default::default();
+        let mut cfg = SimulatorConfig::preset("tiny").unwrap();
+        cfg.expert.dropout = 0.0;
+        cfg.unet.dropout = 0.0;
+        let model = trainable(cfg.init::<AB>(&device));
+        let schedule = Schedule::cosine(cfg.diffusion.timesteps);
+        // The same two clips twice, so each micro-batch of two has the whole batch's batch-norm
+        // statistics; their timesteps differ, and the micro-batches draw the whole batch's
+        // noise in two halves.
+        let a = batch::<AB>(&cfg, 2, &device);
+        let whole = Batch::cat(&[a.clone(), a]);
+        let ts = [100, 700, 300, 900];
+        let single = GradientsParams::from_grads(
+            model.loss_at(&whole, &schedule, &mut Noise::new(5), &ts).total.backward(),
+            &model,
+        );
+        let mut noise = Noise::new(5);
+        let mut part = 0;
+        let (micro, _) = accumulate_gradients(&model, &whole, 2, |clips| {
+            part += 1;
+            model.loss_at(clips, &schedule, &mut noise, &ts[2 * part - 2..2 * part])
+        });
+        assert_eq!(part, 2);
+        let (rel, count) = relative_difference(&model, &single, &micro);
+        assert!(count > 50, "only {count} gradients compared");
+        assert!(rel < 1e-4, "the accumulated gradient is {rel} off the whole batch's");
+        // One micro-batch alone is not the whole: the comparison can fail.
+        let (first, _) = accumulate_gradients(&model, &whole.slice(0..2), 2, |clips| {
+            model.loss_at(clips, &schedule, &mut Noise::new(5), &ts[0..2])
+        });
+        let (rel, _) = relative_difference(&model, &single, &first);
+        assert!(rel > 1e-2, "one micro-batch already gives the whole batch's gradient ({rel})");
     }
 
     #[test]

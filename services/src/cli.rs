@@ -477,6 +477,10 @@ pub struct BenchModelArgs {
     /// `matmul` or `reduce` group-norm sums (default: the device's fast choice)
     #[arg(long)]
     pub norm: Option<String>,
+    /// Clips the training step puts through the model at a time (gradient accumulation;
+    /// default: the whole batch)
+    #[arg(long)]
+    pub micro_batch: Option<usize>,
     /// What the training step's backward pass keeps (`balanced`: recompute memory-bound results;
     /// CUDA only)
     #[arg(long, value_enum, default_value_t)]

@@ -64,6 +64,7 @@ pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
         batches: if args.batch.is_empty() { if gpu { vec![1, 16] } else { vec![1, 4] } } else { args.batch },
         train_batch: args.train_batch.unwrap_or(if gpu { 18 } else { 4 }),
         clip_steps: args.clip_steps,
+        micro_batch: args.micro_batch,
         repeats: args.repeats.max(1),
     };
     let rows = dispatch_autodiff(device, args.checkpointing, job)??;

@@ -43,6 +43,8 @@ pub struct ModelBench {
     pub batches: Vec<usize>,
     pub train_batch: usize,
     pub clip_steps: Vec<usize>,
+    /// Gradient accumulation in the training step ([`OptimConfig::micro_batch`]).
+    pub micro_batch: Option<usize>,
     pub repeats: usize,
 }
 
@@ -90,13 +92,18 @@ impl OnAutodiff for ModelBench {
         drop(sim);
         if self.train_batch > 0 {
             let model: Simulator<AB> = cfg.init(&device);
-            let mut trainer = Trainer::<AB>::new(model, OptimConfig::default(), 0);
+            let optim = OptimConfig { micro_batch: self.micro_batch, ..OptimConfig::default() };
+            let mut trainer = Trainer::<AB>::new(model, optim, 0);
             let batch = Batch::<AB>::random(&cfg, self.train_batch, &device);
             let ms = time::<AB, _>(&device, self.repeats.min(5), || {
                 trainer.step(&batch);
             });
             // Forward, and backward at twice its cost.
-            rows.push(row("train step", self.train_batch, ms, Some(3 * cfg.unet.flops(self.train_batch))));
+            let what = match self.micro_batch {
+                Some(m) if m < self.train_batch => format!("train step, micro-batches of {m}"),
+                _ => "train step".into(),
+            };
+            rows.push(row(&what, self.train_batch, ms, Some(3 * cfg.unet.flops(self.train_batch))));
             tracing::info!(
                 batch = self.train_batch,
                 ms,
