@@ -212,8 +212,8 @@ impl<B: Backend> Conv2d<B> {
     }
 
     /// The convolution as one 2D product, `[O, K] @ [K, N·Ho·Wo]` with `K = 9C` (or `C` for
-    /// 1x1): a product broadcast over the batch, `[1, O, K] @ [N, K, Ho·Wo]`, ran at 11-12
-    /// TFLOP/s on an H100 in burn-cuda's fixed-kernel build.
+    /// 1x1), rather than a weight broadcast over the batch (`[1, O, K] @ [N, K, Ho·Wo]`, 11-12
+    /// TFLOP/s on an H100 without autotune; the 2D form was not measurably faster there).
     fn forward_gemm(&self, x: Tensor<B, 4>) -> Tensor<B, 4> {
         let [n, c, h, w] = x.dims();
         let [o, _, k, _] = self.weight.dims();
