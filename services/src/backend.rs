@@ -181,3 +181,25 @@ pub fn dispatch_autodiff_devices<W: OnAutodiffDevices>(
         ),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Reports that it ran.
+    struct Ran;
+
+    impl OnAutodiff for Ran {
+        type Output = &'static str;
+        fn run<B: AutodiffBackend>(self, _: B::Device) -> Self::Output {
+            "ran"
+        }
+    }
+
+    #[test]
+    fn balanced_checkpointing_on_the_cpu_is_refused_with_its_reason() {
+        assert_eq!(dispatch_autodiff(DeviceSpec::Cpu, Checkpointing::None, Ran).unwrap(), "ran");
+        let err = dispatch_autodiff(DeviceSpec::Cpu, Checkpointing::Balanced, Ran).unwrap_err();
+        assert!(err.to_string().contains("CUDA devices only"), "{err}");
+    }
+}

@@ -640,3 +640,22 @@ impl OnAutodiff for FramesJob {
         Ok(FramesReport { first, last, spread })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_shipped_training_files_parse() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let mut files: Vec<_> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path()).collect();
+        files.sort();
+        assert!(files.len() >= 4, "{files:?}");
+        for path in files {
+            let (file, cfg) = read_config(&path).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
+            assert_eq!(file.preset, cfg.preset, "{}", path.display());
+        }
+        let (paper, _) = read_config(&dir.join("paper.toml")).unwrap();
+        assert_eq!((paper.batch_size, paper.optim.micro_batch), (18, Some(2)));
+    }
+}
