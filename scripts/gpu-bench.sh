@@ -67,14 +67,13 @@ for what in "$@"; do
     tests) step model-tests 300 $G/model-tests --test-threads 1 on_cuda ;;
     tiny) step burn-tiny 90 $B bench model --preset tiny --device cuda --json --repeats 5 ;;
     paper) step burn-paper-gemm-bf16 240 $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1,16 --train-batch 0 --repeats 5 ;;
-    train) step burn-paper-train 240 $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1 --clip-steps 10 --train-batch 18 --repeats 3 ;;
+    train) # the paper's batch of 18, two clips at a time: at about 15 GB of autodiff state a clip,
+      # batch 8 already exceeded an H100's 80 GB (docs/BENCHMARKS.md, 2026-12-14)
+      step burn-paper-train 300 $B bench model --preset paper --device cuda --json --batch 1 --clip-steps 0 --train-batch 18 --micro-batch 2 --repeats 3 ;;
     train-mem) # training memory and speed against batch, with and without balanced checkpointing
       for ck in ${CKPT:-none balanced}; do for b in ${BATCHES:-2 4 8}; do
         step burn-train-$ck-b$b 200 $B bench model --preset paper --device cuda --json --batch 1 --clip-steps 0 --train-batch $b --repeats 3 --checkpointing $ck
       done; done ;;
-    train18) # the paper's batch, two clips at a time (gradient accumulation: 15 GB of autodiff state a clip)
-      step burn-paper-train18-micro2 300 $B bench model --preset paper --device cuda --json --batch 1 --clip-steps 0 --train-batch 18 --micro-batch 2 --repeats 3 ;;
-    train8) step burn-paper-train8 200 $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1 --clip-steps 10 --train-batch 8 --repeats 3 ;;
     train-run) # issue 6: a short real training run of the paper preset; samples and loss curve come back.
       step train-run ${LIMIT:-560} $B quickstart --preset paper --device cuda --config configs/paper-gpu-short.toml --data ${DATA:-/tmp/synth} --runs /tmp/runs --checkpointing ${CKPT:-none}
       mkdir -p "$W/train-run" && cp -r /tmp/runs/paper/loss.csv /tmp/runs/paper/loss.png /tmp/runs/paper/samples "$W/train-run/"; pack ;;
