@@ -203,7 +203,7 @@ impl<B: Backend> Simulator<B> {
 mod tests {
     use super::*;
     use crate::TestBackend;
-    use burn::tensor::Distribution;
+    use crate::diffusion::Noise;
 
     fn tiny() -> Simulator<TestBackend> {
         SimulatorConfig::preset("tiny").unwrap().init(&Default::default())
@@ -212,17 +212,11 @@ mod tests {
     fn outputs(sim: &Simulator<TestBackend>) -> Vec<f32> {
         let d = Default::default();
         let c = &sim.config;
-        let x = Tensor::<TestBackend, 2>::random(
-            [3, c.modalities[0].frame_dim()],
-            Distribution::Normal(0.0, 1.0),
-            &d,
-        );
+        // The crate's own generator: burn's is shared with the tests running beside this one.
+        let mut noise = Noise::new(5);
+        let x = noise.normal::<TestBackend, 2>([3, c.modalities[0].frame_dim()], &d);
         let enc = sim.encoders[0].forward(x).projected;
-        let frames = Tensor::<TestBackend, 4>::random(
-            [2, 3, c.image_size, c.image_size],
-            Distribution::Normal(0.0, 1.0),
-            &d,
-        );
+        let frames = noise.normal::<TestBackend, 4>([2, 3, c.image_size, c.image_size], &d);
         let z = sim.frame_encoder.encode(frames);
         enc.into_data()
             .to_vec::<f32>()
@@ -238,12 +232,7 @@ mod tests {
         let sim = tiny();
         sim.save(dir.path()).unwrap();
         let back = Simulator::<TestBackend>::load(dir.path(), &Default::default()).unwrap();
-        // Same seed for the random inputs: compare on identical inputs.
-        <TestBackend as Backend>::seed(&Default::default(), 5);
-        let a = outputs(&sim);
-        <TestBackend as Backend>::seed(&Default::default(), 5);
-        let b = outputs(&back);
-        assert_eq!(a, b);
+        assert_eq!(outputs(&sim), outputs(&back));
         assert_eq!(sim.num_params(), back.num_params());
     }
 

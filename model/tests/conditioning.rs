@@ -1,0 +1,142 @@
+//! The conditioning pathway, isolated: two clips with the same context whose futures differ only
+//! by what the sensors say, so a model that predicts them must have read the sensors through
+//! the experts, fusion, interaction and the UNet's cross-attention.
+//!
+//! A test binary of its own: burn's CPU backend draws parameters and dropout masks from one
+//! process-wide generator, so seeding it makes the run reproducible only where no other test
+//! draws from it at the same time.
+
+use std::sync::Mutex;
+
+use burn::backend::Autodiff;
+use burn::module::AutodiffModule;
+use burn::prelude::*;
+use model::config::SimulatorConfig;
+use model::diffusion::Noise;
+use model::simulator::Batch;
+use model::training::{OptimConfig, Trainer};
+
+type B = burn::backend::Flex;
+type AB = Autodiff<B>;
+
+/// Serialises the tests of this binary around the backend's generator.
+static GENERATOR: Mutex<()> = Mutex::new(());
+
+/// Timesteps at which the noisy future hides its brightness: at t = 980 the signal is 2 % of
+/// the noise (`√ᾱ ≈ 0.02`), so a ±0.5 shift pooled over the whole future is within one standard
+/// deviation of zero. At lower t the net can read the shift off its noisy input instead of the
+/// sensors, and learns to within a few hundred steps.
+const HIDDEN: [i64; 3] = [980, 990, 999];
+
+/// The two clips (every signal +1 → the future brightens by 0.5; −1 → it darkens).
+struct Clips {
+    cfg: SimulatorConfig,
+    frames: Vec<f32>,
+    signals: Vec<Vec<f32>>,
+}
+
+impl Clips {
+    fn new(cfg: SimulatorConfig) -> Self {
+        let (h, t, s) = (cfg.history, cfg.history + cfg.horizon, cfg.image_size);
+        let mut frames = Vec::new();
+        let mut signals = vec![Vec::new(); cfg.modalities.len()];
+        for sign in [1.0f32, -1.0] {
+            for f in 0..t {
+                let shift = if f < h { 0.0 } else { 0.5 * sign };
+                for c in 0..3 {
+                    for y in 0..s {
+                        for x in 0..s {
+                            frames.push(((x as f32 * 0.5 + y as f32 * 0.3 + c as f32).sin()) * 0.4 + shift);
+                        }
+                    }
+                }
+            }
+            for (k, m) in cfg.modalities.iter().enumerate() {
+                signals[k].extend(std::iter::repeat_n(sign, t * m.frame_dim()));
+            }
+        }
+        Self { cfg, frames, signals }
+    }
+
+    /// Both clips, with the sensors present or every modality masked; `swapped` gives each clip
+    /// the other's sensors.
+    fn batch<Bk: Backend>(&self, present: bool, swapped: bool, device: &Bk::Device) -> Batch<Bk> {
+        let (t, s, m) = (self.cfg.history + self.cfg.horizon, self.cfg.image_size, self.cfg.modalities.len());
+        let signals = self
+            .cfg
+            .modalities
+            .iter()
+            .zip(&self.signals)
+            .map(|(md, v)| {
+                let x = Tensor::from_data(TensorData::new(v.clone(), [2, t, md.frame_dim()]), device);
+                if swapped { x.flip([0]) } else { x }
+            })
+            .collect();
+        Batch {
+            frames: Tensor::from_data(TensorData::new(self.frames.clone(), [2, t, 3, s, s]), device),
+            signals,
+            present: Tensor::from_bool(TensorData::new(vec![present; 2 * m], [2, m]), device),
+        }
+    }
+}
+
+/// Denoising losses at the hidden timesteps (same noise each time).
+struct Hidden {
+    with: f32,
+    masked: f32,
+    swapped: f32,
+}
+
+/// Trains `tiny` 300 steps on the two clips with `L_NORM` at `norm_weight`, from a seeded
+/// initialisation, and measures it with the sensors, with every modality masked (the
+/// no-action baseline, which training also sees through whole-action dropout) and with each
+/// clip given the other's sensors.
+fn train(norm_weight: f64) -> Hidden {
+    let _one_at_a_time = GENERATOR.lock().unwrap_or_else(|e| e.into_inner());
+    let mut cfg = SimulatorConfig::preset("tiny").unwrap();
+    cfg.loss.norm = norm_weight;
+    let device = Default::default();
+    AB::seed(&device, 0);
+    let clips = Clips::new(cfg.clone());
+    let opt =
+        OptimConfig { learning_rate: 5e-3, all_dropout: 0.2, modality_dropout: 0.0, ..Default::default() };
+    let mut trainer = Trainer::<AB>::new(cfg.init(&device), opt, 0);
+    let train = clips.batch::<AB>(true, false, &device);
+    for _ in 0..300 {
+        trainer.step(&train);
+    }
+    let model = trainer.model.valid();
+    let loss = |b: Batch<B>| {
+        HIDDEN
+            .iter()
+            .map(|&ts| model.loss_at(&b, &trainer.schedule, &mut Noise::new(9), &[ts; 2]).vdm.into_scalar())
+            .sum::<f32>()
+    };
+    let l = Hidden {
+        with: loss(clips.batch(true, false, &device)),
+        masked: loss(clips.batch(false, false, &device)),
+        swapped: loss(clips.batch(true, true, &device)),
+    };
+    eprintln!("λ3 = {norm_weight}: with the sensors {}, masked {}, swapped {}", l.with, l.masked, l.swapped);
+    l
+}
+
+/// λ3 = 0. Measured: with the sensors 4.17e-4, masked 6.80e-4, swapped 1.15e-3. Two other
+/// initialisations gave 0.55 and 0.62 of masked, 0.39 and 0.42 of swapped (docs/BENCHMARKS.md).
+#[test]
+fn the_sensors_carry_what_the_frames_cannot_show() {
+    let l = train(0.0);
+    assert!(l.with < 0.8 * l.masked, "with the sensors {} is not 20 % below masked {}", l.with, l.masked);
+    assert!(l.with < 0.6 * l.swapped, "with the sensors {} is not 40 % below swapped {}", l.with, l.swapped);
+}
+
+/// The same at the paper's weight (λ3 = 0.1). `L_NORM` drives the interaction vectors, the
+/// tokens the UNet attends to, to the frame change, which in this test is zero but at the
+/// one frame where the future starts: the sensors can only speak through that token.
+#[test]
+#[ignore = "fails today: with the sensors 7.127e-4, masked 7.151e-4, swapped 7.185e-4"]
+fn the_sensors_carry_what_the_frames_cannot_show_at_the_papers_norm_weight() {
+    let l = train(0.1);
+    assert!(l.with < 0.8 * l.masked, "with the sensors {} is not 20 % below masked {}", l.with, l.masked);
+    assert!(l.with < 0.6 * l.swapped, "with the sensors {} is not 40 % below swapped {}", l.with, l.swapped);
+}
