@@ -377,8 +377,9 @@ fn the_robustness_study_stops_and_starts_encoders_of_one_running_pipeline() {
 /// validation subject's denoising loss by 4 %, but the held-out subject's sampled MSE is 0.00549
 /// with them against 0.00496 without; on another draw of the world it was 3.5 % lower with them
 /// (docs/BENCHMARKS.md). With the condition tokens scaled to unit RMS (`TokenScale`) the
-/// sensors no longer hurt but do not help: 0.00576 against 0.00575. The tiny model's use of the
-/// actions does not yet carry over to a new subject.
+/// sensors no longer hurt but do not help: 0.00576 against 0.00575; without L_NORM (λ3 = 0),
+/// 0.00662 against 0.00661. The tiny model's use of the actions does not yet carry over to a
+/// new subject.
 #[test]
 #[ignore = "fails today: at 1000 steps the held-out MSE is 0.00576 with sensors against 0.00575 without; run with --ignored (10 minutes)"]
 fn a_briefly_trained_model_beats_its_no_action_baseline_on_the_held_out_subject() {
