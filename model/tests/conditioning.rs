@@ -22,10 +22,11 @@ type AB = Autodiff<B>;
 /// Serialises the tests of this binary around the backend's generator.
 static GENERATOR: Mutex<()> = Mutex::new(());
 
-/// Timesteps at which the noisy future hides its brightness: at t = 980 the signal is 2 % of
-/// the noise (`√ᾱ ≈ 0.02`), so a ±0.5 shift pooled over the whole future is within one standard
-/// deviation of zero. At lower t the net can read the shift off its noisy input instead of the
-/// sensors, and learns to within a few hundred steps.
+/// Timesteps at which the noisy future hides its brightness: at t = 980 the signal is 3 % of
+/// the noise (`√ᾱ = 0.031`), so a ±0.5 shift pooled over the whole future (3,072 values) stands
+/// 0.86 standard deviations from zero, and less later. At t = 950 it stands 2.2 away: there
+/// the net can read the shift off its noisy input instead of the sensors, and learns to within
+/// a few hundred steps.
 const HIDDEN: [i64; 3] = [980, 990, 999];
 
 /// The two clips (every signal +1 → the future brightens by 0.5; −1 → it darkens).
