@@ -67,6 +67,14 @@ impl Schedule {
         snr.min(gamma) / (snr + 1.0)
     }
 
+    /// The timesteps at which a noisy sample keeps at most `amplitude` of its signal
+    /// (`√ᾱ_t ≤ amplitude`): where the model's prediction must come from its conditions, since
+    /// its noisy input shows next to nothing. Always at least `T − 1`.
+    pub fn hiding(&self, amplitude: f64) -> Vec<i64> {
+        let last = self.len() as i64 - 1;
+        (0..last).filter(|&t| self.alpha_bar(t).sqrt() <= amplitude).chain([last]).collect()
+    }
+
     /// `S` timesteps from `T − 1` down to 0, evenly spaced.
     pub fn respaced(&self, steps: usize) -> Vec<i64> {
         let last = (self.len() - 1) as f64;
@@ -247,6 +255,17 @@ mod tests {
         assert!(s.alphas_cumprod.windows(2).all(|w| w[1] < w[0]));
         assert_eq!(s.respaced(1000), (0..1000).rev().collect::<Vec<i64>>());
         assert_eq!(s.respaced(4), vec![999, 666, 333, 0]);
+    }
+
+    #[test]
+    fn the_hiding_timesteps_are_the_last_ones_below_the_amplitude() {
+        let s = Schedule::cosine(1000);
+        let hiding = s.hiding(0.03);
+        let first = hiding[0];
+        assert_eq!(hiding, (first..1000).collect::<Vec<i64>>());
+        assert!(s.alpha_bar(first).sqrt() <= 0.03 && s.alpha_bar(first - 1).sqrt() > 0.03);
+        assert!((970..990).contains(&first), "{first}");
+        assert_eq!(s.hiding(0.0), vec![999]);
     }
 
     #[test]

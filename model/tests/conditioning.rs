@@ -22,12 +22,11 @@ type AB = Autodiff<B>;
 /// Serialises the tests of this binary around the backend's generator.
 static GENERATOR: Mutex<()> = Mutex::new(());
 
-/// Timesteps at which the noisy future hides its brightness: at t = 980 the signal is 3 % of
-/// the noise (`√ᾱ = 0.031`), so a ±0.5 shift pooled over the whole future (3,072 values) stands
-/// 0.86 standard deviations from zero, and less later. At t = 950 it stands 2.2 away: there
-/// the net can read the shift off its noisy input instead of the sensors, and learns to within
-/// a few hundred steps.
-const HIDDEN: [i64; 3] = [980, 990, 999];
+/// The signal a noisy clip keeps where it hides its future: from t ≈ 980 on, `√ᾱ_t` ≤ 0.03,
+/// and a ±0.5 shift pooled over the whole future (3,072 values) stands at most 0.86 standard
+/// deviations from zero. At t = 950 it stands 2.2 away: there the net can read the shift off its
+/// noisy input instead of the sensors, and learns to within a few hundred steps.
+const HIDDEN: f64 = 0.03;
 
 /// The two clips (every signal +1 → the future brightens by 0.5; −1 → it darkens).
 struct Clips {
@@ -81,7 +80,7 @@ impl Clips {
     }
 }
 
-/// Denoising losses at the hidden timesteps (same noise each time).
+/// Denoising losses summed over the timesteps that hide the future (same noise each time).
 struct Hidden {
     with: f32,
     masked: f32,
@@ -108,7 +107,9 @@ fn train(norm_weight: f64) -> Hidden {
     }
     let model = trainer.model.valid();
     let loss = |b: Batch<B>| {
-        HIDDEN
+        trainer
+            .schedule
+            .hiding(HIDDEN)
             .iter()
             .map(|&ts| model.loss_at(&b, &trainer.schedule, &mut Noise::new(9), &[ts; 2]).vdm.into_scalar())
             .sum::<f32>()
@@ -122,7 +123,7 @@ fn train(norm_weight: f64) -> Hidden {
     l
 }
 
-/// λ3 = 0. Measured: with the sensors 4.17e-4, masked 6.80e-4, swapped 1.15e-3. Two other
+/// λ3 = 0. Measured: with the sensors 2.35e-3, masked 3.82e-3, swapped 6.43e-3. Two other
 /// initialisations gave 0.55 and 0.62 of masked, 0.39 and 0.42 of swapped (docs/BENCHMARKS.md).
 #[test]
 fn the_sensors_carry_what_the_frames_cannot_show() {
@@ -135,7 +136,7 @@ fn the_sensors_carry_what_the_frames_cannot_show() {
 /// tokens the UNet attends to, to the frame change, which in this test is zero but at the
 /// one frame where the future starts: the sensors can only speak through that token.
 #[test]
-#[ignore = "fails today: with the sensors 7.127e-4, masked 7.151e-4, swapped 7.185e-4"]
+#[ignore = "fails today: with the sensors 4.043e-3, masked 4.057e-3, swapped 4.077e-3"]
 fn the_sensors_carry_what_the_frames_cannot_show_at_the_papers_norm_weight() {
     let l = train(0.1);
     assert!(l.with < 0.8 * l.masked, "with the sensors {} is not 20 % below masked {}", l.with, l.masked);

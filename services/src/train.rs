@@ -338,7 +338,10 @@ fn train<B: AutodiffBackend>(job: TrainJob, devices: Vec<B::Device>) -> Result<V
         }
         let last = trainer.step == job.file.steps;
         if !val_idx.is_empty() && (trainer.step % job.file.validate_every == 0 || last) {
-            let [v, blind] = [true, false].map(|sensors| validate(&trainer, &val_clips, sensors, &device));
+            let spread: Vec<i64> =
+                (0..val_clips.len()).map(|i| (i * 97 % trainer.schedule.len()) as i64).collect();
+            let [v, blind] =
+                [true, false].map(|sensors| validate(&trainer, &val_clips, sensors, &spread, &device));
             let (v, blind) = (v?, blind?);
             for (split, l) in [("val", &v), ("val_no_action", &blind)] {
                 writeln!(
@@ -348,7 +351,14 @@ fn train<B: AutodiffBackend>(job: TrainJob, devices: Vec<B::Device>) -> Result<V
                 )?;
             }
             // How much the sensors lower the denoising loss: zero while the model ignores them.
-            let action_gain = 1.0 - v.vdm / blind.vdm.max(f32::MIN_POSITIVE);
+            let gain = |v: &StepLosses, blind: &StepLosses| 1.0 - v.vdm / blind.vdm.max(f32::MIN_POSITIVE);
+            let action_gain = gain(&v, &blind);
+            // The same where the noisy clip hides its future, so only the sensors can tell it:
+            // the spread timesteps are dominated by light noise, where the frames show it.
+            let hiding = trainer.schedule.hiding(HIDING_SIGNAL);
+            let [h, h_blind] =
+                [true, false].map(|sensors| validate(&trainer, &val_clips, sensors, &hiding, &device));
+            let action_gain_hidden = gain(&h?, &h_blind?);
             // What a user sees: sampled clips, which a small denoising gain need not improve.
             let [sampled, sampled_blind] =
                 [true, false].map(|sensors| sampled_mse(&trainer, &val_clips, sensors, &device));
@@ -358,6 +368,7 @@ fn train<B: AutodiffBackend>(job: TrainJob, devices: Vec<B::Device>) -> Result<V
                 val_vdm = v.vdm,
                 val_vdm_no_action = blind.vdm,
                 action_gain,
+                action_gain_hidden,
                 val_sampled_mse = sampled?,
                 val_sampled_mse_no_action = sampled_blind?,
                 "validation"
@@ -374,12 +385,17 @@ fn train<B: AutodiffBackend>(job: TrainJob, devices: Vec<B::Device>) -> Result<V
     Ok(history)
 }
 
-/// The EMA model's loss on the validation clips, at fixed timesteps and noise, with every
-/// modality present (`sensors`) or every one masked (the no-action baseline).
+/// `√ᾱ_t` at or below which a noisy clip hides its future (t ≥ 980 of the cosine schedule's 1000).
+const HIDING_SIGNAL: f64 = 0.03;
+
+/// The EMA model's loss on the validation clips, clip `i` at timestep `ts[i % ts.len()]` with
+/// fixed noise, with every modality present (`sensors`) or every one masked (the no-action
+/// baseline).
 fn validate<B: AutodiffBackend>(
     trainer: &Trainer<B>,
     clips: &[Clip],
     sensors: bool,
+    ts: &[i64],
     device: &B::Device,
 ) -> Result<StepLosses> {
     let cfg = &trainer.model.config;
@@ -387,8 +403,7 @@ fn validate<B: AutodiffBackend>(
     for (k, chunk) in clips.chunks(4).enumerate() {
         let present = vec![vec![sensors; cfg.modalities.len()]; chunk.len()];
         let b = batch::<B::InnerBackend>(chunk, cfg, &present, device);
-        let ts: Vec<i64> =
-            (0..chunk.len()).map(|i| ((k * 4 + i) * 97 % trainer.schedule.len()) as i64).collect();
+        let ts: Vec<i64> = (0..chunk.len()).map(|i| ts[(k * 4 + i) % ts.len()]).collect();
         let l = trainer.evaluate(&b, &ts, 1234 + k as u64);
         let w = chunk.len() as f32 / clips.len() as f32;
         sum.total += l.total * w;
