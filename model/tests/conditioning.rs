@@ -123,22 +123,26 @@ fn train(norm_weight: f64) -> Hidden {
     l
 }
 
-/// λ3 = 0. Measured: with the sensors 2.35e-3, masked 3.82e-3, swapped 6.43e-3. Two other
-/// initialisations gave 0.55 and 0.62 of masked, 0.39 and 0.42 of swapped (docs/BENCHMARKS.md).
-#[test]
-fn the_sensors_carry_what_the_frames_cannot_show() {
-    let l = train(0.0);
+/// The sensors are read: the loss with them is well below the masked one, and further below
+/// the loss with each clip given the other's sensors.
+fn assert_read(l: Hidden) {
     assert!(l.with < 0.8 * l.masked, "with the sensors {} is not 20 % below masked {}", l.with, l.masked);
     assert!(l.with < 0.6 * l.swapped, "with the sensors {} is not 40 % below swapped {}", l.with, l.swapped);
 }
 
-/// The same at the paper's weight (λ3 = 0.1). `L_NORM` drives the interaction vectors, the
-/// tokens the UNet attends to, to the frame change, which in this test is zero but at the
-/// one frame where the future starts: the sensors can only speak through that token.
+/// λ3 = 0. Measured: with the sensors 2.90e-3, masked 4.39e-3, swapped 7.49e-3 (2.35e-3,
+/// 3.82e-3, 6.43e-3 before the tokens were centred, when two other initialisations gave 0.55
+/// and 0.62 of masked, 0.39 and 0.42 of swapped: docs/BENCHMARKS.md).
 #[test]
-#[ignore = "fails today: with the sensors 4.043e-3, masked 4.057e-3, swapped 4.077e-3"]
+fn the_sensors_carry_what_the_frames_cannot_show() {
+    assert_read(train(0.0));
+}
+
+/// The same at the paper's weight (λ3 = 0.1), where `L_NORM` pulls every interaction vector,
+/// the tokens the UNet attends to, toward the frame change (0.003-0.011 here). Measured: 2.52e-3
+/// with the sensors, 5.57e-3 masked, 8.15e-3 swapped. Before the UNet centred its tokens
+/// (`TokenNorm`): 4.043e-3, 4.057e-3, 4.077e-3 — the sensors were silenced.
+#[test]
 fn the_sensors_carry_what_the_frames_cannot_show_at_the_papers_norm_weight() {
-    let l = train(0.1);
-    assert!(l.with < 0.8 * l.masked, "with the sensors {} is not 20 % below masked {}", l.with, l.masked);
-    assert!(l.with < 0.6 * l.swapped, "with the sensors {} is not 40 % below swapped {}", l.with, l.swapped);
+    assert_read(train(0.1));
 }

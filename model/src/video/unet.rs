@@ -51,35 +51,58 @@ pub struct UNet3dConfig {
     pub kernels: Kernels,
 }
 
-/// Divides the condition tokens by one running estimate of their root mean square (batch norm's
-/// statistics, without centring or affine). `L_NORM` sets a token's norm to the frame change,
-/// `|z_x_t − z_x_{t−1}|`, small in slow scenes, and tokens that small barely move the
-/// cross-attention; one scale for all tokens keeps what their norms say, the rate of change.
+/// Standardises the condition tokens: subtracts a running estimate of their mean (per channel)
+/// and divides by one of their root mean square about it (batch norm's statistics, without
+/// affine). `L_NORM` sets a token's norm to the frame change, `|z_x_t − z_x_{t−1}|`, small in
+/// slow scenes; shrinking every token that far leaves the part they share (the projections'
+/// biases) larger than the part the sensors change, and the cross-attention then sees tokens
+/// that barely differ. Centred, what differs is all that is left; one scale for all tokens keeps
+/// how much they differ from one another.
 #[derive(Module, Debug)]
-pub struct TokenScale<B: Backend> {
-    /// `[1]`: the running mean square (its one entry counts as a parameter).
+pub struct TokenNorm<B: Backend> {
+    /// `[d]`: the running mean.
+    pub mean: RunningState<Tensor<B, 1>>,
+    /// `[1]`: the running mean square about the mean (its one entry counts as a parameter).
     pub mean_square: RunningState<Tensor<B, 1>>,
     pub momentum: f64,
 }
 
-impl<B: Backend> TokenScale<B> {
-    pub fn new(device: &B::Device) -> Self {
-        Self { mean_square: RunningState::new(Tensor::ones([1], device)), momentum: 0.1 }
+impl<B: Backend> TokenNorm<B> {
+    pub fn new(d: usize, device: &B::Device) -> Self {
+        Self {
+            mean: RunningState::new(Tensor::zeros([d], device)),
+            mean_square: RunningState::new(Tensor::ones([1], device)),
+            momentum: 0.1,
+        }
     }
 
-    /// Training (autodiff) uses the batch's mean square and updates the running one;
-    /// inference uses the running one.
+    /// Training (autodiff) uses the batch's statistics and updates the running ones; inference
+    /// uses the running ones.
+    ///
+    /// # Shapes
+    /// - `x`: `[..., d]` → the same
     pub fn forward<const D: usize>(&self, x: Tensor<B, D>) -> Tensor<B, D> {
         let device = x.device();
-        let mean_square = if B::ad_enabled(&device) {
-            let batch = x.clone().square().mean();
-            let running = self.mean_square.value_sync().to_device(&device).mul_scalar(1.0 - self.momentum);
-            self.mean_square.update(running + batch.clone().detach().mul_scalar(self.momentum));
-            batch
+        let dims = x.dims();
+        let d = dims[D - 1];
+        let rows = x.reshape([dims.iter().product::<usize>() / d, d]);
+        let (mean, mean_square) = if B::ad_enabled(&device) {
+            let mean = rows.clone().mean_dim(0);
+            let mean_square = (rows.clone() - mean.clone()).square().mean();
+            let m = self.momentum;
+            let blend = |running: &RunningState<Tensor<B, 1>>, batch: Tensor<B, 1>| {
+                running.value_sync().to_device(&device).mul_scalar(1.0 - m) + batch.detach().mul_scalar(m)
+            };
+            self.mean.update(blend(&self.mean, mean.clone().reshape([d])));
+            self.mean_square.update(blend(&self.mean_square, mean_square.clone()));
+            (mean, mean_square)
         } else {
-            self.mean_square.value().to_device(&device)
+            (
+                self.mean.value().to_device(&device).reshape([1, d]),
+                self.mean_square.value().to_device(&device),
+            )
         };
-        x / (mean_square + 1e-8).sqrt().reshape([1; D])
+        ((rows - mean) / (mean_square + 1e-8).sqrt().reshape([1, 1])).reshape(dims)
     }
 }
 
@@ -103,7 +126,7 @@ pub struct Level<B: Backend> {
 pub struct UNet3d<B: Backend> {
     pub time_embed: Vec<Dense<B>>,
     /// I2VGen's context embedding: an MLP over the condition tokens (with a residual here).
-    pub cond_scale: TokenScale<B>,
+    pub cond_norm: TokenNorm<B>,
     pub cond_embed: Vec<Dense<B>>,
     pub cond_position: Param<Tensor<B, 2>>,
     pub conv_in: Conv2d<B>,
@@ -271,7 +294,7 @@ impl UNet3dConfig {
         let b = self.base_channels;
         let c_in = 3 + 3 * self.context_frames;
         let d = self.cond_dim;
-        let mut n = dense_params(b, t, true) + dense_params(t, t, true) + self.cond_tokens * d + 1;
+        let mut n = dense_params(b, t, true) + dense_params(t, t, true) + self.cond_tokens * d + d + 1;
         n += dense_params(d, 4 * d, true) + dense_params(4 * d, d, true);
         n += conv_params(c_in, b, 3);
         for (layers, resample) in plan.down.iter().chain(plan.up.iter()) {
@@ -341,7 +364,7 @@ impl UNet3dConfig {
             LayerPlan { c_in: plan.mid, c_out: plan.mid, attention: true, resolution: plan.mid_resolution };
         UNet3d {
             time_embed: vec![Dense::new(b, t, true, device), Dense::new(t, t, true, device)],
-            cond_scale: TokenScale::new(device),
+            cond_norm: TokenNorm::new(self.cond_dim, device),
             cond_embed: vec![
                 Dense::new(self.cond_dim, 4 * self.cond_dim, true, device).with_compute(o.kernels.compute),
                 Dense::new(4 * self.cond_dim, self.cond_dim, true, device).with_compute(o.kernels.compute),
@@ -405,7 +428,7 @@ impl<B: Backend> UNet3d<B> {
         let c_t = temb.dims()[1];
         let temb = temb.reshape([b, 1, c_t]).expand([b, f, c_t]).reshape([b * f, c_t]);
         let [_, _, k, d] = cond.dims();
-        let cond = self.cond_scale.forward(cond);
+        let cond = self.cond_norm.forward(cond);
         let cond = cond.clone() + self.cond_embed[1].forward(silu(self.cond_embed[0].forward(cond)));
         let cond = (cond + self.cond_position.val().reshape([1, 1, k, d])).reshape([b * f, k, d]);
 
