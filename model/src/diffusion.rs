@@ -19,6 +19,12 @@ pub struct DiffusionConfig {
     pub min_snr_gamma: f64,
 }
 
+/// `√ᾱ_t` at or below which a noisy clip hides its future: t ≥ 980 of the cosine schedule's
+/// 1000. There a ±0.5 brightness shift pooled over a 16x16, 4-frame future (3,072 values) stands
+/// at most 0.86 standard deviations from zero; at t = 950 it stands 2.2 away, and a net can read
+/// it off its noisy input instead of its conditions.
+pub const HIDING_SIGNAL: f64 = 0.03;
+
 /// `ᾱ_t` for `t = 0 … T−1`.
 #[derive(Debug, Clone)]
 pub struct Schedule {
@@ -260,10 +266,10 @@ mod tests {
     #[test]
     fn the_hiding_timesteps_are_the_last_ones_below_the_amplitude() {
         let s = Schedule::cosine(1000);
-        let hiding = s.hiding(0.03);
+        let hiding = s.hiding(HIDING_SIGNAL);
         let first = hiding[0];
         assert_eq!(hiding, (first..1000).collect::<Vec<i64>>());
-        assert!(s.alpha_bar(first).sqrt() <= 0.03 && s.alpha_bar(first - 1).sqrt() > 0.03);
+        assert!(s.alpha_bar(first).sqrt() <= HIDING_SIGNAL && s.alpha_bar(first - 1).sqrt() > HIDING_SIGNAL);
         assert!((970..990).contains(&first), "{first}");
         assert_eq!(s.hiding(0.0), vec![999]);
     }

@@ -39,7 +39,7 @@ pub struct OptimConfig {
     pub all_dropout: f64,
     /// Gradient accumulation: the batch goes through the model this many clips at a time, for
     /// the gradient of its mean loss in a micro-batch's memory. Batch statistics (the experts'
-    /// batch norm, the condition-token scale) then come from each micro-batch.
+    /// batch norm, the condition tokens' mean and scale) then come from each micro-batch.
     pub micro_batch: Option<usize>,
 }
 

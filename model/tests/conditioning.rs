@@ -12,7 +12,7 @@ use burn::backend::Autodiff;
 use burn::module::AutodiffModule;
 use burn::prelude::*;
 use model::config::SimulatorConfig;
-use model::diffusion::Noise;
+use model::diffusion::{HIDING_SIGNAL, Noise};
 use model::simulator::Batch;
 use model::training::{OptimConfig, Trainer};
 
@@ -21,12 +21,6 @@ type AB = Autodiff<B>;
 
 /// Serialises the tests of this binary around the backend's generator.
 static GENERATOR: Mutex<()> = Mutex::new(());
-
-/// The signal a noisy clip keeps where it hides its future: from t ≈ 980 on, `√ᾱ_t` ≤ 0.03,
-/// and a ±0.5 shift pooled over the whole future (3,072 values) stands at most 0.86 standard
-/// deviations from zero. At t = 950 it stands 2.2 away: there the net can read the shift off its
-/// noisy input instead of the sensors, and learns to within a few hundred steps.
-const HIDDEN: f64 = 0.03;
 
 /// The two clips (every signal +1 → the future brightens by 0.5; −1 → it darkens).
 struct Clips {
@@ -109,7 +103,7 @@ fn train(norm_weight: f64) -> Hidden {
     let loss = |b: Batch<B>| {
         trainer
             .schedule
-            .hiding(HIDDEN)
+            .hiding(HIDING_SIGNAL)
             .iter()
             .map(|&ts| model.loss_at(&b, &trainer.schedule, &mut Noise::new(9), &[ts; 2]).vdm.into_scalar())
             .sum::<f32>()

@@ -22,7 +22,7 @@ use burn::tensor::backend::AutodiffBackend;
 use burn_store::ModuleSnapshot;
 use model::checkpoint::{self, Part};
 use model::config::SimulatorConfig;
-use model::diffusion::{Noise, SamplerConfig};
+use model::diffusion::{HIDING_SIGNAL, Noise, SamplerConfig};
 use model::frame_encoder::{FrameEncoder, LatentSpread, latent_spread};
 use model::metrics;
 use model::parallel::DataParallel;
@@ -384,9 +384,6 @@ fn train<B: AutodiffBackend>(job: TrainJob, devices: Vec<B::Device>) -> Result<V
     pb.finish_and_clear();
     Ok(history)
 }
-
-/// `√ᾱ_t` at or below which a noisy clip hides its future (t ≥ 980 of the cosine schedule's 1000).
-const HIDING_SIGNAL: f64 = 0.03;
 
 /// The EMA model's loss on the validation clips, clip `i` at timestep `ts[i % ts.len()]` with
 /// fixed noise, with every modality present (`sensors`) or every one masked (the no-action
