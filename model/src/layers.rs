@@ -49,7 +49,12 @@ impl Compute {
 pub enum ConvMode {
     #[default]
     Native,
+    /// im2col, `[O, 9C] @ [9C, N·H·W]`.
     Gemm,
+    /// im2col with the pixels as rows, `[N·H·W, 9C] @ [9C, O]` (inference; training takes
+    /// [`ConvMode::Gemm`]'s form).
+    #[serde(rename = "gemm-pixels")]
+    GemmPixels,
 }
 
 /// How group normalisation sums its groups; both keep the statistics in f32.
@@ -205,10 +210,11 @@ impl<B: Backend> Conv2d<B> {
                 );
                 self.compute.output(y)
             }
-            ConvMode::Gemm => self.forward_gemm(x),
+            ConvMode::GemmPixels if !B::ad_enabled(&x.device()) => self.forward_pixels(x),
+            ConvMode::Gemm | ConvMode::GemmPixels => self.forward_gemm(x),
         };
         let [n, o, _, _] = y.dims();
-        y + per_item(self.bias.val(), n).reshape([n, o, 1, 1])
+        y + per_channel(self.bias.val(), [n, o, 1, 1], 1)
     }
 
     /// The convolution as one 2D product, `[O, K] @ [K, N·Ho·Wo]` with `K = 9C` (or `C` for
@@ -252,6 +258,30 @@ impl<B: Backend> Conv2d<B> {
     }
 }
 
+impl<B: Backend> Conv2d<B> {
+    /// [`Self::forward_gemm`]'s product with the pixels as rows, `[N·Ho·Wo, K] @ [K, O]`:
+    /// the windows laid out channels-last by one copy, the weight as a transposed view.
+    fn forward_pixels(&self, x: Tensor<B, 4>) -> Tensor<B, 4> {
+        let [n, c, h, w] = x.dims();
+        let [o, _, k, _] = self.weight.dims();
+        let s = self.stride;
+        let (ho, wo) = (h.div_ceil(s), w.div_ceil(s));
+        let x = self.compute.cast(x);
+        let rows = if k == 1 {
+            let x = if s == 1 { x } else { x.slice(s![.., .., 0..h;2, 0..w;2]) };
+            x.permute([0, 2, 3, 1]).reshape([n * ho * wo, c])
+        } else {
+            let xp = pad_zeros(x, [(0, 0), (0, 0), (1, 1), (1, 1)]);
+            let windows: Tensor<B, 6> = xp.unfold::<5, _>(2, 3, s).unfold(3, 3, s);
+            // [N, Ho, Wo, C, 3, 3]: channels outer, (dy, dx) inner, as in `[O, C, 3, 3]`.
+            windows.permute([0, 2, 3, 1, 4, 5]).reshape([n * ho * wo, 9 * c])
+        };
+        let weight = self.compute.cast(self.weight.val().reshape([o, k * k * c]).transpose());
+        let y = self.compute.output(rows.matmul(weight));
+        y.reshape([n, ho, wo, o]).permute([0, 3, 1, 2])
+    }
+}
+
 /// A 1D convolution over frames (kernel 3, same padding), applied at every pixel: natively a
 /// `(3, 1)` 2D convolution over `[B, C, T, H·W]`, or three shifted copies in one product.
 #[derive(Module, Debug)]
@@ -284,7 +314,7 @@ impl<B: Backend> TemporalConv<B> {
             let options = burn::tensor::ops::ConvOptions::new([1, 1], [1, 0], [1, 1], 1);
             let y = self.compute.output(burn::tensor::module::conv2d(xs, weight, None, options));
             let y = y.swap_dims(1, 2).reshape([b, t, o, h, w]);
-            return y + per_item(self.bias.val(), b * t).reshape([b, t, o, 1, 1]);
+            return y + per_channel(self.bias.val(), [b, t, o, 1, 1], 2);
         }
         // Three shifted copies in time, then one product over (shift, channel).
         let xc = self.compute.cast(x);
@@ -300,7 +330,7 @@ impl<B: Backend> TemporalConv<B> {
         let weight = self.weight.val().permute([0, 2, 1]).reshape([o, 3 * c]);
         let y = self.compute.output(self.compute.cast(weight).matmul(cols));
         let y = y.reshape([o, b, t, h, w]).permute([1, 2, 0, 3, 4]);
-        y + per_item(self.bias.val(), b * t).reshape([b, t, o, 1, 1])
+        y + per_channel(self.bias.val(), [b, t, o, 1, 1], 2)
     }
 }
 
@@ -363,8 +393,7 @@ impl<B: Backend> GroupNorm<B> {
         let mut shape = [1usize; D];
         shape[0] = n;
         shape[1] = c;
-        y.reshape(dims) * per_item(self.gamma.val(), n).reshape(shape)
-            + per_item(self.beta.val(), n).reshape(shape)
+        y.reshape(dims) * per_channel(self.gamma.val(), shape, 1) + per_channel(self.beta.val(), shape, 1)
     }
 }
 
@@ -386,13 +415,22 @@ fn row_sum<B: Backend>(x: Tensor<B, 2>) -> Tensor<B, 2> {
     row_sum(x.reshape([rows, len / k, k]).sum_dim(1).reshape([rows, k]))
 }
 
-/// A per-channel vector repeated for each of `n` items, `[n, C]`, so that adding or
-/// multiplying it over `[n, C, ...]` broadcasts a scalar per row of `[n·C, rest]`: flex's fast
-/// path. A `[1, C, 1, 1]` operand instead falls back to an element-by-element walk, which took
-/// a fifth of a `tiny` training step.
-fn per_item<B: Backend>(v: Tensor<B, 1>, n: usize) -> Tensor<B, 2> {
+/// A per-channel vector shaped to broadcast over a tensor of `shape`, whose axis `axis` holds
+/// the channels and whose axes before it the items. On burn-flex it is repeated for each item,
+/// so that the product or sum broadcasts a scalar per row of `[items·C, rest]`, flex's fast
+/// path: a `[1, C, 1, 1]` operand falls back to an element-by-element walk there, which took a
+/// fifth of a `tiny` training step. Elsewhere it broadcasts: on the GPU each repeat was a copy
+/// and kept the binary op out of the fused element-wise kernels (about 470 launches a step).
+fn per_channel<B: Backend, const D: usize>(v: Tensor<B, 1>, shape: [usize; D], axis: usize) -> Tensor<B, D> {
     let c = v.dims()[0];
-    v.reshape([1, c]).repeat_dim(0, n)
+    debug_assert_eq!(shape[axis], c);
+    if B::name(&v.device()).contains("flex") {
+        let items = shape[..axis].iter().product();
+        v.reshape([1, c]).repeat_dim(0, items).reshape(shape)
+    } else {
+        let broadcast: [usize; D] = std::array::from_fn(|i| if i < axis { 1 } else { shape[i] });
+        v.reshape(broadcast)
+    }
 }
 
 /// Multi-head scaled dot-product attention over `[N, L, C]` token sets.
@@ -437,10 +475,12 @@ mod tests {
             let x = Tensor::<TestBackend, 4>::random([2, 5, 8, 6], Distribution::Normal(0.0, 1.0), &device);
             let native = conv.forward(x.clone());
             let gemm = Conv2d { mode: ConvMode::Gemm, ..conv.clone() };
+            let pixels = Conv2d { mode: ConvMode::GemmPixels, ..conv.clone() };
             // Without autodiff the windows are a strided view; with it, a concatenation.
             let tracked = Conv2d::<Autodiff<TestBackend>>::from_inner(gemm.clone());
             for (path, y) in [
                 ("view", gemm.forward(x.clone())),
+                ("pixels", pixels.forward(x.clone())),
                 ("cat", tracked.forward(Tensor::from_inner(x.clone())).inner()),
             ] {
                 assert_eq!(native.dims(), y.dims(), "k={k} s={s} {path}");
@@ -456,7 +496,7 @@ mod tests {
         let x = Tensor::<B, 4>::random([2, 8, 6, 6], Distribution::Normal(0.0, 1.0), device);
         assert_eq!(Compute::Bf16.cast(x.clone()).dtype(), DType::BF16);
         assert_eq!(Compute::Bf16.output(Compute::Bf16.cast(x.clone())).dtype(), DType::F32);
-        for mode in [ConvMode::Native, ConvMode::Gemm] {
+        for mode in [ConvMode::Native, ConvMode::Gemm, ConvMode::GemmPixels] {
             let conv = Conv2d::<B>::new(8, 16, 3, 1, device).with_mode(mode, Compute::F32);
             let reference = conv.forward(x.clone());
             let conv = conv.with_mode(mode, Compute::Bf16);

@@ -53,7 +53,7 @@ pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
             .transpose()
     }
     let kernels = Kernels {
-        conv: parse(&args.conv, "`--conv` takes native or gemm")?.unwrap_or(fast.conv),
+        conv: parse(&args.conv, "`--conv` takes native, gemm or gemm-pixels")?.unwrap_or(fast.conv),
         compute: parse(&args.compute, "`--compute` takes f32 or bf16")?.unwrap_or(fast.compute),
         norm: parse(&args.norm, "`--norm` takes matmul or reduce")?.unwrap_or(fast.norm),
     };

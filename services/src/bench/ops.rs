@@ -59,6 +59,30 @@ impl OnBackend for OpsBench {
             }
         }
 
+        // The `paper` UNet's 3x3 convolution products at batch 1 (8 frames), bf16: the im2col
+        // form `[O, 9C] @ [9C, N·H·W]` with its operands in each memory layout, and transposed
+        // (`[N·H·W, 9C] @ [9C, O]`), to find the layout burn's fixed matmul kernel runs fastest.
+        for (c, px) in [(128, 64), (256, 32), (384, 16), (512, 8)] {
+            let (m, k, n) = (c, 9 * c, 8 * px * px);
+            let flops = 2.0 * (m * k * n) as f64;
+            let rand = |d: [usize; 2]| {
+                Compute::Bf16.cast(Tensor::<B, 2>::random(d, Distribution::Normal(0.0, 1.0), &device))
+            };
+            let (w, wt, x, xt) =
+                (rand([m, k]), rand([k, m]).transpose(), rand([k, n]), rand([n, k]).transpose());
+            let shape = format!("{m}x{k}x{n}");
+            for (variant, lhs, rhs) in [
+                ("W·X, both row-major", w.clone(), x.clone()),
+                ("W·X, X column-major", w.clone(), xt.clone()),
+                ("W·X, W column-major", wt.clone(), x.clone()),
+                ("Xᵀ·Wᵀ, both row-major", xt.clone().transpose(), wt.clone().transpose()),
+                ("Xᵀ·Wᵀ, Wᵀ column-major", xt.clone().transpose(), w.clone().transpose()),
+            ] {
+                let ms = time::<B, _>(&device, r, || lhs.clone().matmul(rhs.clone()));
+                push("conv product", shape.clone(), format!("{variant}, Bf16"), flops, ms);
+            }
+        }
+
         let bytes = 2.0 * (bn * ch * px * px * 4) as f64;
         for mode in [NormMode::Matmul, NormMode::Reduce] {
             let norm = GroupNorm::new(32, ch, &device).with_mode(mode);
