@@ -279,7 +279,7 @@ def main():
                 x = inputs(b)
                 emit("denoise", b, bench(lambda: m(*x), a.repeats), b)
             x = inputs(1)
-            for steps in [int(v) for v in a.clip_steps.split(",")]:
+            for steps in [int(v) for v in a.clip_steps.split(",") if int(v or 0) > 0]:
                 def clip():
                     y = x[0]
                     for i in range(steps):

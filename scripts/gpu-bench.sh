@@ -84,6 +84,7 @@ for what in "$@"; do
     profile-train) # per-kernel time of a batch-2 training step (the profile log holds the denoising step first)
       step burn-paper-profile-train ${LIMIT:-300} env -C $P $B bench model --preset paper --device cuda --json --batch 1 --clip-steps 0 --train-batch 2 --repeats 1 ${EXTRA:-} ;;
     torch-profile) step torch-paper-profile 60 python3 bench/unet_torch.py model/presets/paper.json --profile ;;
+    torch-train) step torch-paper-train 120 python3 bench/unet_torch.py model/presets/paper.json --flops "$FLOPS" --batch 1 --clip-steps 0 --train-batch 18 --repeats 6 ;;
     torch-quick) step torch-paper-quick 70 python3 bench/unet_torch.py model/presets/paper.json --flops "$FLOPS" --clip-steps 20 --train-batch 0 --repeats 5 ;;
     tests-quick) step model-tests 60 $G/model-tests --test-threads 1 bf16_compute_on_cuda ;;
     native) step burn-paper-native-bf16 200 $B bench model --preset paper --device cuda --json --conv native --compute bf16 --batch 1,16 --clip-steps 20 --train-batch 0 --repeats 5 ;;
