@@ -89,6 +89,7 @@ fn wait_for(run: &RunDir, timeout: Duration, what: &str, pred: impl Fn(&RunState
 /// Runs the robustness study on `pipeline` (which must stream a split through encoders).
 pub fn run(mut pipeline: Pipeline, clips_per_pass: usize, out: &Path, quiet: bool) -> Result<PathBuf> {
     let conds = conditions();
+    let split = pipeline.run.split.clone();
     let ingest = pipeline
         .services
         .iter_mut()
@@ -134,7 +135,7 @@ pub fn run(mut pipeline: Pipeline, clips_per_pass: usize, out: &Path, quiet: boo
         tracing::warn!("some service failed during the study; see the run's logs in {}", run.path.display());
     }
     let scores: ScoresFile = run.read_json("scores.json")?;
-    write_tables(out, &conds, &scores, clips_per_pass)
+    write_tables(out, &conds, &scores, clips_per_pass, &split)
 }
 
 fn drive(
@@ -207,7 +208,13 @@ fn drive(
     Ok(())
 }
 
-fn write_tables(out: &Path, conds: &[Condition], scores: &ScoresFile, per_pass: usize) -> Result<PathBuf> {
+fn write_tables(
+    out: &Path,
+    conds: &[Condition],
+    scores: &ScoresFile,
+    per_pass: usize,
+    split: &str,
+) -> Result<PathBuf> {
     std::fs::create_dir_all(out)?;
     let mut by_pass: BTreeMap<u64, Vec<ClipScores>> = BTreeMap::new();
     for c in &scores.clips {
@@ -216,7 +223,7 @@ fn write_tables(out: &Path, conds: &[Condition], scores: &ScoresFile, per_pass: 
     let mut md = String::from("# Robustness to missing modalities\n\n");
     let _ = writeln!(
         md,
-        "Each row is one pass of {per_pass} test clips through the running pipeline, with the encoders of the absent modalities stopped (masked fusion over the rest). 95 % confidence intervals over clips. The paper's numbers (Tables 3a, 8 and 9; ActionSense, 64x64) are beside ours for reference: they are not comparable in value (other data, scale and training), only in ordering. Note that the paper's \"MSE\" is, in its official code, the mean absolute error.\n"
+        "Each row is one pass of {per_pass} {split} clips through the running pipeline, with the encoders of the absent modalities stopped (masked fusion over the rest). 95 % confidence intervals over clips. The paper's numbers (Tables 3a, 8 and 9; ActionSense, 64x64) are beside ours for reference: they are not comparable in value (other data, scale and training), only in ordering. Note that the paper's \"MSE\" is, in its official code, the mean absolute error.\n"
     );
     md.push_str("| condition | modalities fused | clips | MSE (ours) | PSNR (ours) | SSIM (ours) | paper MSE | paper PSNR | paper LPIPS | paper FVD |\n|---|---|---|---|---|---|---|---|---|---|\n");
     let mut rows = Vec::new();
