@@ -380,7 +380,9 @@ fn the_robustness_study_stops_and_starts_encoders_of_one_running_pipeline() {
 /// sensors no longer hurt but do not help: 0.00576 against 0.00575; without L_NORM (λ3 = 0),
 /// 0.00662 against 0.00661. With the tokens centred as well (`TokenNorm`, which lets the
 /// sensors past L_NORM in `model/tests/conditioning.rs`) they hurt again: 0.00772 against
-/// 0.00717. The tiny model's use of the actions does not carry over to a new subject.
+/// 0.00717. The tiny model's use of the actions does not carry over to a new subject: the same
+/// checkpoint's sensors lower the *training* subjects' sampled MSE by 16 % and raise the
+/// validation subject's by 40 % (docs/BENCHMARKS.md, "The sensors fit the training subjects").
 #[test]
 #[ignore = "fails today: at 1000 steps the held-out MSE is 0.00772 with sensors against 0.00717 without; run with --ignored (8 minutes)"]
 fn a_briefly_trained_model_beats_its_no_action_baseline_on_the_held_out_subject() {
