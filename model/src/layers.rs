@@ -256,9 +256,7 @@ impl<B: Backend> Conv2d<B> {
         let y = self.compute.output(self.compute.cast(weight).matmul(cols));
         y.reshape([o, n, ho, wo]).swap_dims(0, 1)
     }
-}
 
-impl<B: Backend> Conv2d<B> {
     /// [`Self::forward_gemm`]'s product with the pixels as rows, `[N·Ho·Wo, K] @ [K, O]`:
     /// the windows laid out channels-last by one copy, the weight as a transposed view.
     fn forward_pixels(&self, x: Tensor<B, 4>) -> Tensor<B, 4> {
@@ -419,8 +417,9 @@ fn row_sum<B: Backend>(x: Tensor<B, 2>) -> Tensor<B, 2> {
 /// the channels and whose axes before it the items. On burn-flex it is repeated for each item,
 /// so that the product or sum broadcasts a scalar per row of `[items·C, rest]`, flex's fast
 /// path: a `[1, C, 1, 1]` operand falls back to an element-by-element walk there, which took a
-/// fifth of a `tiny` training step. Elsewhere it broadcasts: on the GPU each repeat was a copy
-/// and kept the binary op out of the fused element-wise kernels (about 470 launches a step).
+/// fifth of a `tiny` training step. Elsewhere it broadcasts: on the GPU each repeat is a copy
+/// that keeps the binary op out of the fused element-wise kernels (about 470 launches a step
+/// in the profile of docs/BENCHMARKS.md).
 fn per_channel<B: Backend, const D: usize>(v: Tensor<B, 1>, shape: [usize; D], axis: usize) -> Tensor<B, D> {
     let c = v.dims()[0];
     debug_assert_eq!(shape[axis], c);
