@@ -7,7 +7,8 @@
 //! both: burn's `conv2d` ([`ConvMode::Native`], fastest on the CPU backend) and an im2col
 //! through one large matrix product ([`ConvMode::Gemm`]: the nine shifted views of the padded
 //! input concatenated on channels, multiplied by the `[O, 9C]` weight), which takes burn's much
-//! faster matmul path on the GPU.
+//! faster matmul path on the GPU. [`ConvMode::GemmPixels`] is the same product transposed, with
+//! the pixels as rows, to measure which layout burn's matmul kernel prefers.
 
 use burn::module::Param;
 use burn::nn::Initializer;
