@@ -20,27 +20,37 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// Median milliseconds of `repeats` calls of `f` after a warm-up call, waiting for the device
-/// after each call; what a call returns is kept until the device has finished it.
-fn time<B: Backend, T>(device: &B::Device, repeats: usize, mut f: impl FnMut() -> T) -> f64 {
+/// Median wall milliseconds of a call, and of its host part.
+#[derive(Debug, Clone, Copy)]
+struct Timing {
+    /// The call until the device has finished its work.
+    ms: f64,
+    /// The call until it returns, before waiting for the device: the time the host takes to
+    /// issue the work. Near `ms`, the call is bound by the host (launch overhead), not the device.
+    host_ms: f64,
+}
+
+/// Times `repeats` calls of `f` after a warm-up call, waiting for the device after each call;
+/// what a call returns is kept until the device has finished it.
+fn time<B: Backend, T>(device: &B::Device, repeats: usize, mut f: impl FnMut() -> T) -> Timing {
     // On a GPU the first call compiles and autotunes its kernels: say how long that took.
     let t = Instant::now();
     let out = f();
     let _ = B::sync(device);
     drop(out);
     tracing::info!(seconds = t.elapsed().as_secs_f64(), "warm-up call");
-    median(
-        (0..repeats)
-            .map(|_| {
-                let t = Instant::now();
-                let out = f();
-                let _ = B::sync(device);
-                let ms = t.elapsed().as_secs_f64() * 1e3;
-                drop(out);
-                ms
-            })
-            .collect(),
-    )
+    let (ms, host_ms): (Vec<f64>, Vec<f64>) = (0..repeats)
+        .map(|_| {
+            let t = Instant::now();
+            let out = f();
+            let host = t.elapsed().as_secs_f64() * 1e3;
+            let _ = B::sync(device);
+            let ms = t.elapsed().as_secs_f64() * 1e3;
+            drop(out);
+            (ms, host)
+        })
+        .unzip();
+    Timing { ms: median(ms), host_ms: median(host_ms) }
 }
 
 pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
@@ -71,13 +81,23 @@ pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
     if args.json {
         println!("{}", serde_json::to_string_pretty(&rows)?);
     } else {
-        println!("| preset | device | conv | compute | norm | what | batch | median ms | TFLOP/s |");
-        println!("|---|---|---|---|---|---|---|---|---|");
+        println!(
+            "| preset | device | conv | compute | norm | what | batch | median ms | host ms | TFLOP/s |"
+        );
+        println!("|---|---|---|---|---|---|---|---|---|---|");
         for r in &rows {
             let tf = r.tflops.map_or("-".into(), |t| format!("{t:.3}"));
             println!(
-                "| {} | {} | {:?} | {:?} | {:?} | {} | {} | {:.2} | {tf} |",
-                r.preset, r.device, r.kernels.conv, r.kernels.compute, r.kernels.norm, r.what, r.batch, r.ms
+                "| {} | {} | {:?} | {:?} | {:?} | {} | {} | {:.2} | {:.2} | {tf} |",
+                r.preset,
+                r.device,
+                r.kernels.conv,
+                r.kernels.compute,
+                r.kernels.norm,
+                r.what,
+                r.batch,
+                r.ms,
+                r.host_ms
             );
         }
     }

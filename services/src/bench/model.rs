@@ -30,6 +30,10 @@ pub struct Row {
     pub batch: usize,
     /// Median wall time.
     pub ms: f64,
+    /// Median time for the host to issue the work, before waiting for the device: near `ms`
+    /// when the host, not the device, sets the pace. (A training step reads its gradient norm
+    /// back for clipping, so there it includes device time.)
+    pub host_ms: f64,
     /// Counted FLOPs over the median time, when the FLOPs are counted.
     pub tflops: Option<f64>,
     #[serde(flatten)]
@@ -54,13 +58,14 @@ impl OnAutodiff for ModelBench {
     fn run<AB: AutodiffBackend>(self, device: AB::Device) -> Self::Output {
         type Inner<AB> = <AB as AutodiffBackend>::InnerBackend;
         let cfg = SimulatorConfig::preset(&self.preset)?.with_kernels(self.kernels);
-        let row = |what: &str, batch: usize, ms: f64, flops: Option<u64>| Row {
+        let row = |what: &str, batch: usize, timing: super::Timing, flops: Option<u64>| Row {
             preset: self.preset.clone(),
             device: self.device.to_string(),
             what: what.into(),
             batch,
-            ms,
-            tflops: flops.map(|f| f as f64 / (ms / 1e3) / 1e12),
+            ms: timing.ms,
+            host_ms: timing.host_ms,
+            tflops: flops.map(|f| f as f64 / (timing.ms / 1e3) / 1e12),
             kernels: self.kernels,
         };
         let mut rows = Vec::new();
@@ -73,21 +78,21 @@ impl OnAutodiff for ModelBench {
             let context = batch.frames.clone().slice(s![.., 0..h, .., .., ..]);
             let noisy = batch.frames.clone().slice(s![.., h..t, .., .., ..]);
             let tokens = Tensor::<Inner<AB>, 3>::zeros([b, cfg.condition_tokens(), cfg.feature_dim], &device);
-            let ms = time::<Inner<AB>, _>(&device, self.repeats, || {
+            let timing = time::<Inner<AB>, _>(&device, self.repeats, || {
                 let _ = sim.denoise(noisy.clone(), context.clone(), &vec![500; b], tokens.clone());
             });
-            rows.push(row("denoise", b, ms, Some(cfg.unet.flops(b))));
-            tracing::info!(batch = b, ms, "denoising step");
+            rows.push(row("denoise", b, timing, Some(cfg.unet.flops(b))));
+            tracing::info!(batch = b, ms = timing.ms, host_ms = timing.host_ms, "denoising step");
         }
         // One clip, end to end through the model (encoders, fusion, sampling), batch 1.
         let batch = Batch::<Inner<AB>>::random(&cfg, 1, &device);
         for &steps in self.clip_steps.iter().filter(|&&s| s > 0) {
             let sampler = SamplerConfig { kind: SamplerKind::DpmSolver2M, steps, eta: 0.0 };
-            let ms = time::<Inner<AB>, _>(&device, self.repeats.min(5), || {
+            let timing = time::<Inner<AB>, _>(&device, self.repeats.min(5), || {
                 let _ = sim.predict(&batch, &schedule, sampler, &mut Noise::new(3));
             });
-            rows.push(row(&format!("clip@{steps}"), 1, ms, Some(cfg.unet.flops(1) * steps as u64)));
-            tracing::info!(steps, ms, "clip");
+            rows.push(row(&format!("clip@{steps}"), 1, timing, Some(cfg.unet.flops(1) * steps as u64)));
+            tracing::info!(steps, ms = timing.ms, host_ms = timing.host_ms, "clip");
         }
         drop(sim);
         if self.train_batch > 0 {
@@ -95,7 +100,7 @@ impl OnAutodiff for ModelBench {
             let optim = OptimConfig { micro_batch: self.micro_batch, ..OptimConfig::default() };
             let mut trainer = Trainer::<AB>::new(model, optim, 0);
             let batch = Batch::<AB>::random(&cfg, self.train_batch, &device);
-            let ms = time::<AB, _>(&device, self.repeats.min(5), || {
+            let timing = time::<AB, _>(&device, self.repeats.min(5), || {
                 trainer.step(&batch);
             });
             // Forward, and backward at twice its cost.
@@ -103,10 +108,10 @@ impl OnAutodiff for ModelBench {
                 Some(m) if m < self.train_batch => format!("train step, micro-batches of {m}"),
                 _ => "train step".into(),
             };
-            rows.push(row(&what, self.train_batch, ms, Some(3 * cfg.unet.flops(self.train_batch))));
+            rows.push(row(&what, self.train_batch, timing, Some(3 * cfg.unet.flops(self.train_batch))));
             tracing::info!(
                 batch = self.train_batch,
-                ms,
+                ms = timing.ms,
                 params = trainer.model.num_params(),
                 "training step"
             );

@@ -43,7 +43,7 @@ impl OnBackend for OpsBench {
         let b = Tensor::<B, 2>::random([n, n], Distribution::Normal(0.0, 1.0), &device);
         for c in computes {
             let (a, b) = (c.cast(a.clone()), c.cast(b.clone()));
-            let ms = time::<B, _>(&device, r, || a.clone().matmul(b.clone()));
+            let ms = time::<B, _>(&device, r, || a.clone().matmul(b.clone())).ms;
             push("matmul", format!("{n}x{n}x{n}"), format!("{c:?}"), 2.0 * (n as f64).powi(3), ms);
         }
 
@@ -54,7 +54,7 @@ impl OnBackend for OpsBench {
         for mode in [ConvMode::Native, ConvMode::Gemm] {
             for c in computes {
                 let conv = Conv2d::new(ch, ch, 3, 1, &device).with_mode(mode, c);
-                let ms = time::<B, _>(&device, r, || conv.forward(x.clone()));
+                let ms = time::<B, _>(&device, r, || conv.forward(x.clone())).ms;
                 push("conv3x3", format!("[{bn},{ch},{px},{px}]->{ch}"), format!("{mode:?} {c:?}"), flops, ms);
             }
         }
@@ -78,7 +78,7 @@ impl OnBackend for OpsBench {
                 ("Xᵀ·Wᵀ, both row-major", xt.clone().transpose(), wt.clone().transpose()),
                 ("Xᵀ·Wᵀ, Wᵀ column-major", xt.clone().transpose(), w.clone().transpose()),
             ] {
-                let ms = time::<B, _>(&device, r, || lhs.clone().matmul(rhs.clone()));
+                let ms = time::<B, _>(&device, r, || lhs.clone().matmul(rhs.clone())).ms;
                 push("conv product", shape.clone(), format!("{variant}, Bf16"), flops, ms);
             }
         }
@@ -87,7 +87,7 @@ impl OnBackend for OpsBench {
         for mode in [NormMode::Matmul, NormMode::Reduce] {
             let norm = GroupNorm::new(32, ch, &device).with_mode(mode);
             // Reported as TB/s of f32 traffic (one read, one write), not FLOP/s.
-            let ms = time::<B, _>(&device, r, || norm.forward(x.clone()));
+            let ms = time::<B, _>(&device, r, || norm.forward(x.clone())).ms;
             push("group norm", format!("[{bn},{ch},{px},{px}]"), format!("{mode:?} f32 (TB/s)"), bytes, ms);
         }
 
@@ -97,14 +97,15 @@ impl OnBackend for OpsBench {
         let flops = 4.0 * (bn * heads) as f64 * (len * len * dh) as f64;
         for c in computes {
             let shape = format!("[{bn},{heads},{len},{dh}]");
-            let ms = time::<B, _>(&device, r, || attention(q.clone(), q.clone(), q.clone(), heads, c));
+            let ms = time::<B, _>(&device, r, || attention(q.clone(), q.clone(), q.clone(), heads, c)).ms;
             push("attention", shape.clone(), format!("burn {c:?}"), flops, ms);
             let ms = time::<B, _>(&device, r, || {
                 let split = |x: Tensor<B, 3>| c.cast(x.reshape([bn, len, heads, dh]).swap_dims(1, 2));
                 let (q, k, v) = (split(q.clone()), split(q.clone()), split(q.clone()));
                 let w = burn::tensor::activation::softmax(q.matmul(k.transpose()).mul_scalar(0.125), 3);
                 c.output(w.matmul(v))
-            });
+            })
+            .ms;
             push("attention", shape, format!("naive {c:?}"), flops, ms);
         }
         rows
