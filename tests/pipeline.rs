@@ -371,7 +371,7 @@ fn the_robustness_study_stops_and_starts_encoders_of_one_running_pipeline() {
 /// held-out subject better with its sensors than the same net with every modality masked (which
 /// training also sees, through whole-action dropout).
 ///
-/// Fails today, so it is not in the default run (it also takes 12 minutes on 2 cores). At
+/// Fails today, so it is not in the default run (it also takes 11 minutes on 2 cores). At
 /// 200-300 steps the validation loss with and without sensors agrees to 0.1 %, whatever the
 /// attention layout, initialisation or frame history. At 1000 steps the sensors lower the
 /// validation subject's denoising loss by 4 %, but the held-out subject's sampled MSE is 0.00549
@@ -383,8 +383,10 @@ fn the_robustness_study_stops_and_starts_encoders_of_one_running_pipeline() {
 /// 0.00717. The tiny model's use of the actions does not carry over to a new subject: the same
 /// checkpoint's sensors lower the *training* subjects' sampled MSE by 16 % and raise the
 /// validation subject's by 40 % (docs/BENCHMARKS.md, "The sensors fit the training subjects").
+/// With 3.3x the clips per subject the harm goes, but so does any gain: 1.00-1.01 of the masked
+/// net's MSE on both new subjects at 1000 and at 3000 steps ("More clips per subject").
 #[test]
-#[ignore = "fails today: at 1000 steps the held-out MSE is 0.00772 with sensors against 0.00717 without; run with --ignored (8 minutes)"]
+#[ignore = "fails today: its recipe gave a held-out MSE of 0.00554 with sensors against 0.00556 without (2026-12-17); run with --ignored (11 minutes)"]
 fn a_briefly_trained_model_beats_its_no_action_baseline_on_the_held_out_subject() {
     let f = fixture();
     let s = Scratch::new();
