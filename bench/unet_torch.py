@@ -207,18 +207,22 @@ class UNet3d(nn.Module):
 
 
 def bench(fn, repeats):
+    """Median milliseconds of a call on the GPU, and of the host's part: the time until the call
+    returns, before the sync (the counterpart of `host_ms` in `mmsim bench model`)."""
     fn()
     torch.cuda.synchronize()
-    times = []
+    times, host = [], []
     for _ in range(repeats):
         start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        t0 = time.perf_counter()
         start.record()
         fn()
         end.record()
+        host.append((time.perf_counter() - t0) * 1e3)
         torch.cuda.synchronize()
         times.append(start.elapsed_time(end))
-    times.sort()
-    return times[len(times) // 2]
+    mid = lambda v: sorted(v)[len(v) // 2]  # as mmsim's median
+    return mid(times), mid(host)
 
 
 def main():
@@ -250,9 +254,10 @@ def main():
         return (torch.randn(b, f, 3, s, s, device=dev, generator=g), torch.randn(b, hctx, 3, s, s, device=dev, generator=g),
                 torch.full((b,), 500.0, device=dev), torch.randn(b, f, k, d, device=dev, generator=g))
 
-    def emit(what, batch, ms, flops_mult):
+    def emit(what, batch, timing, flops_mult):
+        ms, host_ms = timing
         tf = a.flops * flops_mult / (ms / 1e3) / 1e12 if a.flops else None
-        print(json.dumps({"preset": preset["preset"], "device": torch.cuda.get_device_name(), "what": what, "impl": label, "batch": batch, "ms": ms, "tflops": tf}), flush=True)
+        print(json.dumps({"preset": preset["preset"], "device": torch.cuda.get_device_name(), "what": what, "impl": label, "batch": batch, "ms": ms, "host_ms": host_ms, "tflops": tf}), flush=True)
 
     if a.profile:
         # The counterpart of CubeCL's per-kernel summary (`PROFILE=1 scripts/gpu-bench.sh profile-b1`).
