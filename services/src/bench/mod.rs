@@ -21,13 +21,13 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 /// Median wall milliseconds of a call, and of its host part.
-#[derive(Debug, Clone, Copy)]
-struct Timing {
+#[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize)]
+pub struct Timing {
     /// The call until the device has finished its work.
-    ms: f64,
+    pub ms: f64,
     /// The call until it returns, before waiting for the device: the time the host takes to
     /// issue the work. Near `ms`, the call is bound by the host (launch overhead), not the device.
-    host_ms: f64,
+    pub host_ms: f64,
 }
 
 /// Times `repeats` calls of `f` after a warm-up call, waiting for the device after each call;
@@ -96,8 +96,8 @@ pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
                 r.kernels.norm,
                 r.what,
                 r.batch,
-                r.ms,
-                r.host_ms
+                r.timing.ms,
+                r.timing.host_ms
             );
         }
     }

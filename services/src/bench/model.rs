@@ -18,7 +18,7 @@ use model::training::{OptimConfig, Trainer};
 use serde::{Deserialize, Serialize};
 use shared_types::pipeline::SamplerKind;
 
-use super::time;
+use super::{Timing, time};
 use crate::backend::{DeviceSpec, OnAutodiff};
 
 /// One measurement.
@@ -28,12 +28,10 @@ pub struct Row {
     pub device: String,
     pub what: String,
     pub batch: usize,
-    /// Median wall time.
-    pub ms: f64,
-    /// Median time for the host to issue the work, before waiting for the device: near `ms`
-    /// when the host, not the device, sets the pace. (A training step reads its gradient norm
-    /// back for clipping, so there it includes device time.)
-    pub host_ms: f64,
+    /// Median wall and host time. (A training step reads its gradient norm back for clipping,
+    /// so there the host time includes device time.)
+    #[serde(flatten)]
+    pub timing: Timing,
     /// Counted FLOPs over the median time, when the FLOPs are counted.
     pub tflops: Option<f64>,
     #[serde(flatten)]
@@ -58,13 +56,12 @@ impl OnAutodiff for ModelBench {
     fn run<AB: AutodiffBackend>(self, device: AB::Device) -> Self::Output {
         type Inner<AB> = <AB as AutodiffBackend>::InnerBackend;
         let cfg = SimulatorConfig::preset(&self.preset)?.with_kernels(self.kernels);
-        let row = |what: &str, batch: usize, timing: super::Timing, flops: Option<u64>| Row {
+        let row = |what: &str, batch: usize, timing: Timing, flops: Option<u64>| Row {
             preset: self.preset.clone(),
             device: self.device.to_string(),
             what: what.into(),
             batch,
-            ms: timing.ms,
-            host_ms: timing.host_ms,
+            timing,
             tflops: flops.map(|f| f as f64 / (timing.ms / 1e3) / 1e12),
             kernels: self.kernels,
         };
