@@ -102,7 +102,8 @@ pub struct ServiceSection {
     /// Pattern source: how many messages to send.
     pub count: Option<u64>,
     /// Pattern source: pause between messages. Ingest: one clip every this many milliseconds
-    /// (overrides `rate`), so that latency is measured without queueing.
+    /// (overrides `rate`), so that latency is measured without queueing; the streams end one
+    /// interval after the last clip.
     pub interval_ms: Option<u64>,
     /// Recorder: the MCAP file to write.
     pub output: Option<PathBuf>,

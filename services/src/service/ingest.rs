@@ -248,6 +248,14 @@ pub fn run(ctx: &Context) -> Result<(), ServiceError> {
             )?;
             report.clips.push(clip_id);
         }
+        if ctx.config.interval_ms > 0 {
+            // A paced pass lasts one interval per clip: ending the streams at once would have the
+            // services shut down beside the last clip still in flight, and time that instead.
+            let end = start + Duration::from_millis(ctx.config.interval_ms) * idx.len() as u32;
+            if ctx.node.wait(end.saturating_duration_since(Instant::now())).is_err() {
+                break 'passes;
+            }
+        }
         ctx.run.write_json("ingest.json", &report)?;
     }
     end_streams(&mut outputs)?;
