@@ -199,11 +199,15 @@ impl TensorHeader {
         self.finished_ns[stage as usize] = now_ns;
     }
 
-    /// Carries the stage timestamps of an upstream message into this one (latest wins, so a
-    /// stage that joins several inputs records when the last of them was ready).
+    /// Carries the stage timestamps of an upstream message into this one. A stage run by several
+    /// services at once (the encoders) spans from the first of them to start to the last to
+    /// finish; 0 is "not stamped".
     pub fn inherit_stamps(&mut self, upstream: &TensorHeader) {
         for s in 0..N_STAGES {
-            self.started_ns[s] = self.started_ns[s].max(upstream.started_ns[s]);
+            self.started_ns[s] = match (self.started_ns[s], upstream.started_ns[s]) {
+                (0, t) | (t, 0) => t,
+                (a, b) => a.min(b),
+            };
             self.finished_ns[s] = self.finished_ns[s].max(upstream.finished_ns[s]);
         }
     }
@@ -270,12 +274,18 @@ mod tests {
     }
 
     #[test]
-    fn inherit_keeps_the_latest_stamp() {
+    fn inherit_spans_from_the_first_start_to_the_last_finish() {
         let mut a = TensorHeader::new(1, DType::F32, &[1]);
-        let mut b = a;
+        let (mut b, unstamped) = (a, a);
+        a.stamp_started(Stage::Encoder, 5);
         a.stamp_finished(Stage::Encoder, 10);
+        b.stamp_started(Stage::Encoder, 3);
         b.stamp_finished(Stage::Encoder, 20);
         a.inherit_stamps(&b);
-        assert_eq!(a.finished_ns[Stage::Encoder as usize], 20);
+        a.inherit_stamps(&unstamped);
+        assert_eq!((a.started_ns[Stage::Encoder as usize], a.finished_ns[Stage::Encoder as usize]), (3, 20));
+        let mut c = unstamped;
+        c.inherit_stamps(&a);
+        assert_eq!(c.started_ns[Stage::Encoder as usize], 3);
     }
 }

@@ -20,10 +20,11 @@ use crate::transport::{AnyPublisher, AnySubscriber, now_ns};
 pub struct Latency {
     pub stages_ms: BTreeMap<String, f64>,
     pub end_to_end_ms: f64,
-    /// End to end minus the stages' own work: transport, queueing, waiting.
+    /// End to end minus the time some stage was working: transport, queueing, waiting.
     pub overhead_ms: f64,
-    /// Where the overhead sits: from one stage's end to the next one's start (`encoder` is the
-    /// last encoder to start and to finish, so a core shared by encoders shows up here).
+    /// Where the overhead sits: from one stage's end to the next one's start (`encoder` spans
+    /// from the first encoder to start to the last to finish: encoders that share a core are
+    /// computing, and show up in the stage, not here).
     #[serde(default)]
     pub hops_ms: BTreeMap<String, f64>,
 }
@@ -46,7 +47,9 @@ pub struct ScoresFile {
 /// Latencies from a predicted clip's header and the scorer's own stamps.
 pub fn latency(h: &TensorHeader, scored_ns: u64) -> Latency {
     let mut l = Latency::default();
-    let mut work = 0.0;
+    // The time some stage was working: the union of the stages' spans, since a stage may start
+    // before the previous one finished (an encoder on the first topic ingest sends).
+    let (mut work_ns, mut covered_until) = (0u64, 0u64);
     // The previous stamped stage and its end, for the hop to the next.
     let mut last: Option<(Stage, u64)> = None;
     for s in Stage::ALL {
@@ -55,9 +58,9 @@ pub fn latency(h: &TensorHeader, scored_ns: u64) -> Latency {
             continue;
         }
         if b >= a {
-            let ms = (b - a) as f64 / 1e6;
-            l.stages_ms.insert(s.name().to_string(), ms);
-            work += ms;
+            l.stages_ms.insert(s.name().to_string(), (b - a) as f64 / 1e6);
+            work_ns += b.saturating_sub(a.max(covered_until));
+            covered_until = covered_until.max(b);
         }
         if let Some((prev, end)) = last {
             l.hops_ms.insert(format!("{}→{}", prev.name(), s.name()), a.saturating_sub(end) as f64 / 1e6);
@@ -70,7 +73,7 @@ pub fn latency(h: &TensorHeader, scored_ns: u64) -> Latency {
     let start = h.started_ns[Stage::Ingest as usize];
     if start > 0 {
         l.end_to_end_ms = scored_ns.saturating_sub(start) as f64 / 1e6;
-        l.overhead_ms = (l.end_to_end_ms - work).max(0.0);
+        l.overhead_ms = (l.end_to_end_ms - work_ns as f64 / 1e6).max(0.0);
     }
     l
 }
@@ -251,6 +254,23 @@ mod tests {
             ]
         );
         // The hops add up to the overhead when the stages run one after another.
+        assert_eq!(l.hops_ms.values().sum::<f64>(), l.overhead_ms);
+    }
+
+    #[test]
+    fn overlapping_stages_count_their_shared_time_once() {
+        let mut h = TensorHeader::new(0, DType::U8, &[1]);
+        let ms = 1_000_000;
+        // The first encoder starts at 2 ms, while ingest (1-3 ms) still sends.
+        for (stage, a, b) in [(Stage::Ingest, 1, 3), (Stage::Encoder, 2, 5), (Stage::Sampler, 6, 10)] {
+            h.stamp_started(stage, a * ms);
+            h.stamp_finished(stage, b * ms);
+        }
+        let l = latency(&h, 12 * ms);
+        assert_eq!(l.stages_ms["encoder"], 3.0);
+        assert_eq!(l.hops_ms["ingest→encoder"], 0.0);
+        // Working 1-5 and 6-10 ms of 1-12: the gaps before the sampler and the scorer.
+        assert_eq!(l.overhead_ms, 3.0);
         assert_eq!(l.hops_ms.values().sum::<f64>(), l.overhead_ms);
     }
 }
