@@ -143,7 +143,7 @@ pub fn write_report(dir: &Path, file: &ScoresFile, pipeline: &Pipeline) -> std::
             stages.entry(k.clone()).or_default().push(*v);
         }
         stages.entry("end to end".into()).or_default().push(c.latency.end_to_end_ms);
-        stages.entry("overhead (end to end − stages)".into()).or_default().push(c.latency.overhead_ms);
+        stages.entry("overhead (end to end − stage work)".into()).or_default().push(c.latency.overhead_ms);
     }
     out.push_str("\n## Latency per clip\n\n| stage | p50 ms | p99 ms |\n|---|---|---|\n");
     for (k, mut v) in stages {
