@@ -216,20 +216,22 @@ pub fn run(ctx: &Context) -> Result<(), ServiceError> {
         }
         let start = Instant::now();
         let t0 = idx.first().map_or(0.0, |&i| ds.start_time[i]);
+        let interval = Duration::from_millis(ctx.config.interval_ms);
+        // Sleeps until `due`; false when the process is told to end.
+        let wait_until = |due: Instant| ctx.node.wait(due.saturating_duration_since(Instant::now())).is_ok();
         for (k, &i) in idx.iter().enumerate() {
             if inputs.stop_requested() || ctx.node.wait(Duration::ZERO).is_err() {
                 break 'passes;
             }
-            if ctx.config.interval_ms > 0 {
-                let due = start + Duration::from_millis(ctx.config.interval_ms) * k as u32;
-                if ctx.node.wait(due.saturating_duration_since(Instant::now())).is_err() {
-                    break 'passes;
-                }
+            let due = if !interval.is_zero() {
+                Some(start + interval * k as u32)
             } else if let Rate::Multiple(x) = ctx.config.rate {
-                let due = start + Duration::from_secs_f64(((ds.start_time[i] - t0) / x).clamp(0.0, 1e6));
-                if ctx.node.wait(due.saturating_duration_since(Instant::now())).is_err() {
-                    break 'passes;
-                }
+                Some(start + Duration::from_secs_f64(((ds.start_time[i] - t0) / x).clamp(0.0, 1e6)))
+            } else {
+                None
+            };
+            if due.is_some_and(|due| !wait_until(due)) {
+                break 'passes;
             }
             let clip = ds.read_normalized(i).map_err(|e| ServiceError::Failed(e.to_string()))?;
             let clip_id = pass * PASS_STRIDE + i as u64;
@@ -248,13 +250,10 @@ pub fn run(ctx: &Context) -> Result<(), ServiceError> {
             )?;
             report.clips.push(clip_id);
         }
-        if ctx.config.interval_ms > 0 {
-            // A paced pass lasts one interval per clip: ending the streams at once would have the
-            // services shut down beside the last clip still in flight, and time that instead.
-            let end = start + Duration::from_millis(ctx.config.interval_ms) * idx.len() as u32;
-            if ctx.node.wait(end.saturating_duration_since(Instant::now())).is_err() {
-                break 'passes;
-            }
+        // A paced pass lasts one interval per clip: ending the streams at once would have the
+        // services shut down beside the last clip still in flight, and time that instead.
+        if !interval.is_zero() && !wait_until(start + interval * idx.len() as u32) {
+            break 'passes;
         }
         ctx.run.write_json("ingest.json", &report)?;
     }
