@@ -385,6 +385,11 @@ fn the_robustness_study_stops_and_starts_encoders_of_one_running_pipeline() {
 /// validation subject's by 40 % (docs/BENCHMARKS.md, "The sensors fit the training subjects").
 /// With 3.3x the clips per subject the harm goes, but so does any gain: 1.00-1.01 of the masked
 /// net's MSE on both new subjects at 1000 and at 3000 steps ("More clips per subject").
+/// The world is not short of information: reading the true body turn would cut a
+/// context-only extrapolation's error 6-11x (`services/examples/synth_oracle.rs`). And the
+/// tiny model can learn a pan that only its sensors announce, on images it never saw, at pans
+/// of 1.5 px a frame but not at the 0.25 px typical of this world's 16 px frames
+/// (`model/examples/pan_probe.rs`; docs/BENCHMARKS.md, "A pan only the sensors announce").
 #[test]
 #[ignore = "fails today: its recipe gave a held-out MSE of 0.00554 with sensors against 0.00556 without (2026-12-17); run with --ignored (11 minutes)"]
 fn a_briefly_trained_model_beats_its_no_action_baseline_on_the_held_out_subject() {
@@ -444,6 +449,7 @@ fn a_briefly_trained_model_beats_its_no_action_baseline_on_the_held_out_subject(
     assert_ne!(with_sensors, without);
     let mse_with = eval("with-sensors", with_sensors);
     let mse_without = eval("no-action", without);
+    eprintln!("held-out MSE: {mse_with:.6} with the sensors, {mse_without:.6} with none");
     assert!(
         mse_with < 0.98 * mse_without,
         "held-out MSE with sensors {mse_with:.5} is not 2 % below the no-action baseline's {mse_without:.5}"

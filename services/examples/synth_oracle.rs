@@ -5,6 +5,7 @@
 //! state extrapolated linearly from the two context frames (what the context alone says about
 //! the motion); and the same with the true future state of one part of the wearer, as a perfect
 //! reading of that part's sensors would give it. Mean squared error per pixel, frames in [0, 1].
+//! Then how far the view pans in a frame (percentiles) and how widely the heading spreads.
 //!
 //!   cargo run --release -p services --example synth_oracle -- [FPS]   (default 10)
 //!
@@ -117,6 +118,21 @@ fn main() {
         for (v, (name, _)) in variants.iter().enumerate() {
             print!(" | {name} {:.5}", sums[v] / n);
         }
-        println!();
+        // How far the view pans in one frame, in pixels of the small frame.
+        let step = (world::SIM_HZ / fps) as usize;
+        let px = render::FOCAL * SIZE as f64 / render::HEIGHT as f64;
+        let mut pans: Vec<f64> =
+            states.windows(step + 1).step_by(step).map(|w| (w[step].yaw - w[0].yaw).abs() * px).collect();
+        pans.sort_by(f64::total_cmp);
+        let q = |p: f64| pans[((pans.len() - 1) as f64 * p) as usize];
+        let mean = states.iter().map(|s| s.yaw).sum::<f64>() / states.len() as f64;
+        let sd = (states.iter().map(|s| (s.yaw - mean).powi(2)).sum::<f64>() / states.len() as f64).sqrt();
+        println!(
+            " | pan px a frame p50 {:.3} p90 {:.3} p99 {:.3}, heading sd {:.2} px",
+            q(0.5),
+            q(0.9),
+            q(0.99),
+            sd * px
+        );
     }
 }
