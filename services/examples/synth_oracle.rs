@@ -11,16 +11,17 @@
 //!
 //! The frames are rendered and box-filtered to 16 x 16 here, not decoded from the MP4 that
 //! `mmsim prepare` reads, so the figures differ a little from `mmsim eval`'s.
-use services::data::synth::{render, world};
+use model::metrics::mse;
+use services::data::synth::{render, state_at, world};
 
 const SIZE: usize = 16;
 
 /// The centre square of a frame, box-filtered to `SIZE` x `SIZE`, in [0, 1].
-fn small(f: &render::Frame) -> Vec<f32> {
+fn small(f: &render::Frame) -> Vec<f64> {
     let (w, h) = (render::WIDTH, render::HEIGHT);
     let x0 = (w - h) / 2;
     let cell = h as f64 / SIZE as f64;
-    let mut out = vec![0f32; SIZE * SIZE * 3];
+    let mut out = vec![0.0; SIZE * SIZE * 3];
     for r in 0..SIZE {
         for c in 0..SIZE {
             let (ya, yb) = ((r as f64 * cell) as usize, (((r + 1) as f64) * cell) as usize);
@@ -32,15 +33,11 @@ fn small(f: &render::Frame) -> Vec<f32> {
                         s += f[(y * w + x) * 3 + ch] as f64;
                     }
                 }
-                out[(r * SIZE + c) * 3 + ch] = (s / ((yb - ya) * (xb - xa)) as f64 / 255.0) as f32;
+                out[(r * SIZE + c) * 3 + ch] = s / ((yb - ya) * (xb - xa)) as f64 / 255.0;
             }
         }
     }
     out
-}
-
-fn mse(a: &[f32], b: &[f32]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>() / a.len() as f64
 }
 
 /// `k` frames past `b` on the line through `a` (one frame before) and `b`.
@@ -93,7 +90,7 @@ fn main() {
         let dur = 120.0;
         let acts = world::schedule(dur, subject, 1);
         let states = world::simulate(sub, &acts, dur, 1);
-        let at = |t: f64| &states[((t * world::SIM_HZ).round() as usize).min(states.len() - 1)];
+        let at = |t: f64| state_at(&states, t);
         let mut copy = 0.0;
         let mut sums = vec![0.0; variants.len()];
         let mut n = 0;

@@ -181,7 +181,7 @@ fn jittered_times(start: f64, duration: f64, hz: f64, jitter: f64, rng: &mut Cha
 }
 
 /// The state at (or just before) recording time `t`.
-fn state_at(states: &[State], t: f64) -> &State {
+pub fn state_at(states: &[State], t: f64) -> &State {
     let i = ((t * SIM_HZ).round() as usize).min(states.len() - 1);
     &states[i]
 }
