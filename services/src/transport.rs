@@ -11,11 +11,13 @@
 //! ([`ack_event`]), after attaching.
 
 use std::mem::MaybeUninit;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use iceoryx2::node::Node;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::port_name::PortName;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
@@ -160,12 +162,16 @@ pub struct TensorPublisher<T: Element> {
     max_elements: usize,
     consumers: usize,
     sequence: u64,
+    stall_timeout: Duration,
+    /// Receiver ports the backpressure handler skipped during the send in progress.
+    skipped: Arc<Mutex<Vec<u128>>>,
+    skips: u64,
 }
 
 impl<T: Element> TensorPublisher<T> {
     /// Opens the topic and a publisher sized for its worst case. A subscriber whose buffer stays
-    /// full for `stall_timeout` is skipped for that sample (and the skip is logged), so a hung or
-    /// dead consumer cannot stall the pipeline.
+    /// full for `stall_timeout` is skipped for that sample (and the skip is logged, naming the
+    /// subscriber's service), so a hung or dead consumer cannot stall the pipeline.
     pub fn open(node: &Node<Ipc>, spec: &TopicSpec, stall_timeout: Duration) -> Result<Self, TransportError> {
         let topic = Topic::<T>::open(node, spec)?;
         let port_err = |role, e: &dyn std::fmt::Debug| TransportError::Port {
@@ -173,7 +179,8 @@ impl<T: Element> TensorPublisher<T> {
             role,
             cause: format!("{e:?}"),
         };
-        let topic_name = spec.name.clone();
+        let skipped = Arc::new(Mutex::new(Vec::new()));
+        let skips = skipped.clone();
         let port = topic
             .pubsub
             .publisher_builder()
@@ -184,8 +191,8 @@ impl<T: Element> TensorPublisher<T> {
                 if info.elapsed_time < stall_timeout {
                     BackpressureAction::Retry
                 } else {
-                    tracing::warn!(topic = %topic_name, receiver = info.receiver_port_id,
-                        "a subscriber kept its buffer full for {stall_timeout:?}; skipping it for this sample");
+                    // Logged after the send, where the topic's subscriber list can name it.
+                    skips.lock().expect("not poisoned").push(info.receiver_port_id);
                     BackpressureAction::DiscardData
                 }
             })
@@ -201,7 +208,39 @@ impl<T: Element> TensorPublisher<T> {
             max_elements: spec.max_elements,
             consumers: spec.consumers.len(),
             sequence: 0,
+            stall_timeout,
+            skipped,
+            skips: 0,
         })
+    }
+
+    /// How many times a subscriber was skipped because its buffer stayed full.
+    pub fn skips(&self) -> u64 {
+        self.skips
+    }
+
+    /// The name of the subscriber port `port` of this topic (its node's name), if it is listed.
+    fn subscriber_name(&self, port: u128) -> Option<String> {
+        let mut name = None;
+        self.topic.pubsub.dynamic_config().list_subscribers(|d| {
+            if d.subscriber_id.value() != port {
+                return CallbackProgression::Continue;
+            }
+            name = Some(d.subscriber_name.as_str().to_string());
+            CallbackProgression::Stop
+        });
+        name
+    }
+
+    /// Logs the subscribers skipped by the last send, each by the name of its node.
+    fn report_skips(&mut self) {
+        let skipped = std::mem::take(&mut *self.skipped.lock().expect("not poisoned"));
+        for port in skipped {
+            self.skips += 1;
+            let owner = self.subscriber_name(port).unwrap_or_else(|| "(no longer listed)".into());
+            tracing::warn!(topic = %self.topic.name, subscriber = %owner, port,
+                "a subscriber kept its buffer full for {:?}; skipping it for this sample", self.stall_timeout);
+        }
     }
 
     pub fn topic(&self) -> &str {
@@ -279,7 +318,9 @@ impl<T: Element> TensorPublisher<T> {
         debug_assert_eq!(header.num_elements(), sample.payload().len(), "header shape vs payload");
         header.sent_ns = now_ns();
         *sample.user_header_mut() = header;
-        sample.send().map_err(|e| self.io(format!("send failed: {e:?}")))?;
+        let sent = sample.send();
+        self.report_skips();
+        sent.map_err(|e| self.io(format!("send failed: {e:?}")))?;
         self.sequence += 1;
         self.notifier
             .notify_with_custom_event_id(EventId::new(EVENT_DATA))
@@ -375,7 +416,12 @@ impl<T: Element> TensorSubscriber<T> {
             role,
             cause: format!("{e:?}"),
         };
-        let port = topic.pubsub.subscriber_builder().create().map_err(|e| port_err("subscriber", &e))?;
+        // Named after its node (the service instance), so a publisher can say whose buffer is full.
+        let mut builder = topic.pubsub.subscriber_builder();
+        if let Ok(name) = PortName::new(node.name().as_str()) {
+            builder = builder.name(&name);
+        }
+        let port = builder.create().map_err(|e| port_err("subscriber", &e))?;
         let listener = topic.event.listener_builder().create().map_err(|e| port_err("listener", &e))?;
         let notifier = topic.event.notifier_builder().create().map_err(|e| port_err("notifier", &e))?;
         let sub = Self { topic, port, listener, notifier, slot };
@@ -644,5 +690,27 @@ mod tests {
             .err()
             .unwrap();
         assert!(matches!(err, TransportError::SchemaMismatch { .. }), "{err}");
+    }
+
+    #[test]
+    fn a_subscriber_that_never_drains_is_skipped_and_named() {
+        let base = tempfile::tempdir().unwrap();
+        let run = RunDir::create(base.path()).unwrap();
+        let s = spec("test/stalled", DType::U8, 8, &[]);
+        let laggard = node(&run, "laggard");
+        let sub = TensorSubscriber::<u8>::open(&laggard, &s, None).unwrap();
+        let n = node(&run, "pub");
+        let mut p = TensorPublisher::<u8>::open(&n, &s, Duration::from_millis(20)).unwrap();
+        assert_eq!(p.subscriber_name(sub.port.id().value()).as_deref(), Some("laggard"));
+        p.port.update_connections().unwrap();
+        sub.port.update_connections().unwrap();
+        // The buffer holds 4: the first 4 are delivered, each later one waits 20 ms and is skipped.
+        for i in 0..6 {
+            p.publish(TensorHeader::new(i, DType::U8, &[1]), &[i as u8]).unwrap();
+        }
+        assert_eq!(p.skips(), 2);
+        let got: Vec<u64> =
+            std::iter::from_fn(|| sub.receive().unwrap()).map(|r| r.header().clip_id).collect();
+        assert_eq!(got, [0, 1, 2, 3]);
     }
 }
