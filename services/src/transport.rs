@@ -442,6 +442,11 @@ impl<T: Element> TensorSubscriber<T> {
         self.topic.pubsub.dynamic_config().number_of_publishers()
     }
 
+    /// Whether a sample is waiting, whether or not its notification arrived.
+    pub fn has_samples(&self) -> Result<bool, TransportError> {
+        self.port.has_samples().map_err(|e| self.io(format!("{e:?}")))
+    }
+
     /// Attaches to every publisher present and tells them so.
     fn acknowledge(&self) -> Result<(), TransportError> {
         self.port.update_connections().map_err(|e| self.io(format!("{e:?}")))?;
@@ -544,6 +549,14 @@ impl AnySubscriber {
             Self::U8(s) => s.drain_events(),
             Self::I32(s) => s.drain_events(),
             Self::F32(s) => s.drain_events(),
+        }
+    }
+
+    pub fn has_samples(&self) -> Result<bool, TransportError> {
+        match self {
+            Self::U8(s) => s.has_samples(),
+            Self::I32(s) => s.has_samples(),
+            Self::F32(s) => s.has_samples(),
         }
     }
 

@@ -406,6 +406,18 @@ pub fn serve(inputs: &Inputs, outputs: &mut Outputs, handler: &mut impl Handler)
                 }
             }
         }
+        // A notification can be missed: an iceoryx2 0.10 notifier does not reach a listener that
+        // joins while it notifies, for a moment (in a stress of 600 joins, 100 were missed). So
+        // every wake-up, at least once a second, also serves each input that holds samples.
+        for (i, f) in fired.iter().enumerate() {
+            if !*f && inputs.subs[i].has_samples()? {
+                any = true;
+                if handler.on_input(inputs, outputs, i)? == Flow::Stop {
+                    handler.on_stop(inputs, outputs)?;
+                    return Ok(());
+                }
+            }
+        }
         let ticked = Instant::now() >= next_tick;
         if ticked {
             next_tick = Instant::now() + STATS_INTERVAL;
@@ -419,5 +431,76 @@ pub fn serve(inputs: &Inputs, outputs: &mut Outputs, handler: &mut impl Handler)
             handler.on_stop(inputs, outputs)?;
             return Ok(());
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::run_dir::{PIPELINE_FILE, PLAN_FILE};
+    use iceoryx2::port::update_connections::UpdateConnections;
+    use shared_types::DType;
+
+    /// Takes in `test/a` until it has three samples, or gives up after five seconds.
+    struct Counter {
+        got: usize,
+        until: Instant,
+    }
+
+    impl Handler for Counter {
+        fn on_input(&mut self, inputs: &Inputs, _: &mut Outputs, i: usize) -> Result<Flow, ServiceError> {
+            let AnySubscriber::U8(sub) = &inputs.subs[i] else { unreachable!("u8 only") };
+            while sub.receive()?.is_some() {
+                self.got += 1;
+            }
+            Ok(if self.got == 3 { Flow::Stop } else { Flow::Continue })
+        }
+
+        fn next_timeout(&self) -> Option<Duration> {
+            Some(self.until.saturating_duration_since(Instant::now()))
+        }
+
+        fn on_timeout(&mut self, _: &Inputs, _: &mut Outputs) -> Result<Flow, ServiceError> {
+            Ok(if Instant::now() >= self.until { Flow::Stop } else { Flow::Continue })
+        }
+    }
+
+    #[test]
+    fn samples_whose_notification_never_came_are_still_served() {
+        let base = tempfile::tempdir().unwrap();
+        let run = RunDir::create(base.path()).unwrap();
+        let text = "[run]\n\n[[service]]\nname = \"source\"\nkind = \"pattern-source\"\noutputs = [\"test/a\"]\n\
+                    dtypes = [\"u8\"]\nshapes = [[1]]\n\n[[service]]\nname = \"sink\"\nkind = \"pattern-sink\"\ninputs = [\"test/a\"]\n";
+        let pipeline = shared_types::pipeline::parse("pipeline.toml", text).unwrap();
+        run.write_json(PLAN_FILE, &TopicPlan::derive(&pipeline, None).unwrap()).unwrap();
+        run.write_json(PIPELINE_FILE, &pipeline).unwrap();
+        let ctx = Context::load(run.clone(), "sink", "sink").unwrap();
+        let (inputs, mut outputs) = ctx.ports().unwrap();
+        // A bare iceoryx2 publisher in another thread: it sends and never notifies.
+        let sender = std::thread::spawn(move || {
+            let node =
+                NodeBuilder::new().config(&run.iceoryx_config().unwrap()).create::<ipc::Service>().unwrap();
+            let name = ServiceName::new(&topic::service_name("test/a")).unwrap();
+            let service = node
+                .service_builder(&name)
+                .publish_subscribe::<[u8]>()
+                .user_header::<TensorHeader>()
+                .open()
+                .unwrap();
+            let publisher = service.publisher_builder().initial_max_slice_len(1).create().unwrap();
+            // Past the first tick, by which the subscriber has attached to this publisher.
+            std::thread::sleep(Duration::from_millis(1500));
+            publisher.update_connections().unwrap();
+            for n in 0..3 {
+                let mut sample = publisher.loan_slice(1).unwrap();
+                *sample.user_header_mut() = TensorHeader::new(n, DType::U8, &[1]);
+                sample.send().unwrap();
+            }
+        });
+        let mut counter = Counter { got: 0, until: Instant::now() + Duration::from_secs(6) };
+        serve(&inputs, &mut outputs, &mut counter).unwrap();
+        sender.join().unwrap();
+        assert_eq!(counter.got, 3, "served within a tick, with no notification");
+        assert!(Instant::now() < counter.until, "before the handler gave up");
     }
 }
