@@ -29,7 +29,8 @@ pub struct Scratch {
 
 impl Drop for Scratch {
     fn drop(&mut self) {
-        if std::thread::panicking() {
+        // A failed test keeps its files; `MMSIM_TEST_KEEP=1` keeps a passing test's too.
+        if std::thread::panicking() || std::env::var_os("MMSIM_TEST_KEEP").is_some() {
             self.dir.disable_cleanup(true);
             eprintln!("kept for inspection: {}", self.dir.path().display());
         }
