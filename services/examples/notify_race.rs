@@ -51,7 +51,9 @@ fn main() {
             })
             .collect();
         let start = Instant::now();
-        while event.dynamic_config().number_of_listeners() < LISTENERS && start.elapsed() < Duration::from_secs(5) {
+        while event.dynamic_config().number_of_listeners() < LISTENERS
+            && start.elapsed() < Duration::from_secs(5)
+        {
             notifier.notify().expect("notify");
         }
         let reached = notifier.notify().expect("notify");
