@@ -390,6 +390,9 @@ fn the_robustness_study_stops_and_starts_encoders_of_one_running_pipeline() {
 /// tiny model can learn a pan that only its sensors announce, on images it never saw, at pans
 /// of 1.5 px a frame but not at the 0.25 px typical of this world's 16 px frames
 /// (`model/examples/pan_probe.rs`; docs/BENCHMARKS.md, "A pan only the sensors announce").
+/// A world that turns faster and more often, with 3.3x the clips, does not pass either: on S05
+/// the sensors give 1.07x the masked net's MSE at 1000 steps and 1.29x at 3000; body pose alone
+/// gives 1.00x, and z-scoring each recording by its own statistics 1.05x (same section).
 #[test]
 #[ignore = "fails today: its recipe gave a held-out MSE of 0.00554 with sensors against 0.00556 without (2026-12-17); run with --ignored (11 minutes)"]
 fn a_briefly_trained_model_beats_its_no_action_baseline_on_the_held_out_subject() {
