@@ -406,9 +406,9 @@ pub fn serve(inputs: &Inputs, outputs: &mut Outputs, handler: &mut impl Handler)
                 }
             }
         }
-        // A notification can be missed: an iceoryx2 0.10 notifier does not reach a listener that
-        // joins while it notifies, for a moment (in a stress of 600 joins, 100 were missed). So
-        // every wake-up, at least once a second, also serves each input that holds samples.
+        // A notification can be missed: for a moment, an iceoryx2 0.10 notifier does not reach a
+        // listener that joins while it notifies (about one join in six; `examples/notify_race.rs`).
+        // So every wake-up, at least once a second, also serves each input that holds samples.
         for (i, f) in fired.iter().enumerate() {
             if !*f && inputs.subs[i].has_samples()? {
                 any = true;
@@ -441,7 +441,7 @@ mod tests {
     use iceoryx2::port::update_connections::UpdateConnections;
     use shared_types::DType;
 
-    /// Takes in `test/a` until it has three samples, or gives up after five seconds.
+    /// Takes in `test/a` until it has three samples, or gives up at `until`.
     struct Counter {
         got: usize,
         until: Instant,
