@@ -395,27 +395,20 @@ pub fn serve(inputs: &Inputs, outputs: &mut Outputs, handler: &mut impl Handler)
             handler.on_stop(inputs, outputs)?;
             return Ok(());
         }
-        let mut any = false;
-        for (i, f) in fired.iter().enumerate() {
-            if *f {
-                any = true;
-                inputs.subs[i].drain_events()?;
-                if handler.on_input(inputs, outputs, i)? == Flow::Stop {
-                    handler.on_stop(inputs, outputs)?;
-                    return Ok(());
-                }
-            }
-        }
         // A notification can be missed: for a moment, an iceoryx2 0.10 notifier does not reach a
         // listener that joins while it notifies (about one join in six; `examples/notify_race.rs`).
         // So every wake-up, at least once a second, also serves each input that holds samples.
+        let mut any = false;
         for (i, f) in fired.iter().enumerate() {
-            if !*f && inputs.subs[i].has_samples()? {
-                any = true;
-                if handler.on_input(inputs, outputs, i)? == Flow::Stop {
-                    handler.on_stop(inputs, outputs)?;
-                    return Ok(());
-                }
+            if *f {
+                inputs.subs[i].drain_events()?;
+            } else if !inputs.subs[i].has_samples()? {
+                continue;
+            }
+            any = true;
+            if handler.on_input(inputs, outputs, i)? == Flow::Stop {
+                handler.on_stop(inputs, outputs)?;
+                return Ok(());
             }
         }
         let ticked = Instant::now() >= next_tick;
