@@ -788,6 +788,38 @@ pub fn request(run: &RunDir, request: &Request, timeout: Duration) -> Result<Rep
     serde_json::from_str(&answer).map_err(|e| err(std::io::Error::new(std::io::ErrorKind::InvalidData, e)))
 }
 
+/// Per (topic, subscriber): rate, count, hop latencies, and the samples its publishers skipped
+/// because the subscriber's buffer stayed full. A subscriber that is gone but was skipped keeps
+/// a row with its skips alone.
+pub fn render_topics<'a>(stats: impl Iterator<Item = &'a ServiceStats> + Clone) -> String {
+    let mut skipped = BTreeMap::<(&str, &str), u64>::new();
+    for s in stats.clone() {
+        for (topic, sub, n) in &s.skipped {
+            *skipped.entry((topic, sub)).or_default() += n;
+        }
+    }
+    let mut out = format!(
+        "{:<22} {:<22} {:>9} {:>10} {:>12} {:>12} {:>8}\n",
+        "TOPIC", "SUBSCRIBER", "RATE Hz", "COUNT", "HOP p50 µs", "HOP p99 µs", "SKIPPED"
+    );
+    for s in stats {
+        for t in &s.inputs {
+            let skips = skipped.remove(&(t.topic.as_str(), s.instance.as_str())).unwrap_or(0);
+            out.push_str(&format!(
+                "{:<22} {:<22} {:>9.1} {:>10} {:>12.1} {:>12.1} {:>8}\n",
+                t.topic, s.instance, t.rate_hz, t.count, t.hop_p50_us, t.hop_p99_us, skips
+            ));
+        }
+    }
+    for ((topic, sub), n) in skipped {
+        out.push_str(&format!(
+            "{topic:<22} {sub:<22} {:>9} {:>10} {:>12} {:>12} {n:>8}\n",
+            "-", "-", "-", "-"
+        ));
+    }
+    out
+}
+
 /// The live view `mmsim up` prints once a second.
 pub fn print_live(state: &RunState) {
     let mut out = String::new();
@@ -814,17 +846,60 @@ pub fn render_table(state: &RunState) -> String {
             s.last_exit.clone().unwrap_or_default()
         ));
     }
-    out.push_str(&format!(
-        "\n{:<22} {:<22} {:>9} {:>10} {:>12} {:>12}\n",
-        "TOPIC", "SUBSCRIBER", "RATE Hz", "COUNT", "HOP p50 µs", "HOP p99 µs"
-    ));
-    for stats in state.stats.values() {
-        for t in &stats.inputs {
-            out.push_str(&format!(
-                "{:<22} {:<22} {:>9.1} {:>10} {:>12.1} {:>12.1}\n",
-                t.topic, stats.instance, t.rate_hz, t.count, t.hop_p50_us, t.hop_p99_us
-            ));
+    out.push('\n');
+    out.push_str(&render_topics(state.stats.values()));
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::service::TopicStats;
+
+    fn stats(instance: &str, inputs: &[&str], skipped: &[(&str, &str, u64)]) -> ServiceStats {
+        ServiceStats {
+            service: instance.into(),
+            instance: instance.into(),
+            pid: 1,
+            inputs: inputs
+                .iter()
+                .map(|t| TopicStats {
+                    topic: t.to_string(),
+                    count: 7,
+                    rate_hz: 1.0,
+                    hop_p50_us: 1.0,
+                    hop_p99_us: 2.0,
+                })
+                .collect(),
+            sent: vec![],
+            skipped: skipped.iter().map(|(t, s, n)| (t.to_string(), s.to_string(), *n)).collect(),
+            stage_p50_ms: 0.0,
+            stage_p99_ms: 0.0,
         }
     }
-    out
+
+    /// Skips reported by publishers land on the subscriber's row; a gone subscriber keeps one.
+    #[test]
+    fn the_topic_table_shows_each_subscribers_skips() {
+        let docs = [
+            stats("ingest", &[], &[("video/context", "scorer", 3), ("sensor/emg", "encoder-emg", 2)]),
+            stats("fusion", &["video/context"], &[]),
+            stats("scorer", &["video/context"], &[]),
+        ];
+        let table = render_topics(docs.iter());
+        let row = |sub: &str, topic: &str| {
+            table
+                .lines()
+                .find(|l| l.starts_with(topic) && l.split_whitespace().nth(1) == Some(sub))
+                .unwrap_or_else(|| panic!("no row for {sub} on {topic}:\n{table}"))
+                .split_whitespace()
+                .last()
+                .unwrap()
+                .to_string()
+        };
+        assert_eq!(row("scorer", "video/context"), "3");
+        assert_eq!(row("fusion", "video/context"), "0");
+        assert_eq!(row("encoder-emg", "sensor/emg"), "2");
+        assert_eq!(table.lines().count(), 4, "{table}");
+    }
 }

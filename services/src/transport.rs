@@ -10,6 +10,7 @@
 //! ([`EVENT_HELLO`]) until every planned consumer has answered on its own event id
 //! ([`ack_event`]), after attaching.
 
+use std::collections::BTreeMap;
 use std::mem::MaybeUninit;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -165,7 +166,8 @@ pub struct TensorPublisher<T: Element> {
     stall_timeout: Duration,
     /// Receiver ports the backpressure handler skipped during the send in progress.
     skipped: Arc<Mutex<Vec<u128>>>,
-    skips: u64,
+    /// Samples skipped so far, by the name of the subscriber that missed them.
+    skips: BTreeMap<String, u64>,
 }
 
 impl<T: Element> TensorPublisher<T> {
@@ -210,13 +212,13 @@ impl<T: Element> TensorPublisher<T> {
             sequence: 0,
             stall_timeout,
             skipped,
-            skips: 0,
+            skips: BTreeMap::new(),
         })
     }
 
-    /// How many times a subscriber was skipped because its buffer stayed full.
-    pub fn skips(&self) -> u64 {
-        self.skips
+    /// How many samples each subscriber missed because its buffer stayed full, by its name.
+    pub fn skips(&self) -> &BTreeMap<String, u64> {
+        &self.skips
     }
 
     /// The name of the subscriber port `port` of this topic (its node's name), if it is listed.
@@ -236,10 +238,10 @@ impl<T: Element> TensorPublisher<T> {
     fn report_skips(&mut self) {
         let skipped = std::mem::take(&mut *self.skipped.lock().expect("not poisoned"));
         for port in skipped {
-            self.skips += 1;
             let owner = self.subscriber_name(port).unwrap_or_else(|| "(no longer listed)".into());
             tracing::warn!(topic = %self.topic.name, subscriber = %owner, port,
                 "a subscriber kept its buffer full for {:?}; skipping it for this sample", self.stall_timeout);
+            *self.skips.entry(owner).or_default() += 1;
         }
     }
 
@@ -600,6 +602,14 @@ impl AnyPublisher {
             Self::F32(p) => p.topic(),
         }
     }
+
+    pub fn skips(&self) -> &BTreeMap<String, u64> {
+        match self {
+            Self::U8(p) => p.skips(),
+            Self::I32(p) => p.skips(),
+            Self::F32(p) => p.skips(),
+        }
+    }
 }
 
 #[cfg(test)]
@@ -721,7 +731,7 @@ mod tests {
         for i in 0..6 {
             p.publish(TensorHeader::new(i, DType::U8, &[1]), &[i as u8]).unwrap();
         }
-        assert_eq!(p.skips(), 2);
+        assert_eq!(p.skips(), &BTreeMap::from([("laggard".to_string(), 2)]));
         let got: Vec<u64> =
             std::iter::from_fn(|| sub.receive().unwrap()).map(|r| r.header().clip_id).collect();
         assert_eq!(got, [0, 1, 2, 3]);

@@ -208,19 +208,7 @@ pub fn top(args: TopArgs) -> Result<ExitCode> {
             continue;
         }
         next += Duration::from_secs(1);
-        println!(
-            "{:<22} {:<24} {:>9} {:>10} {:>12} {:>12}",
-            "TOPIC", "SUBSCRIBER", "RATE Hz", "COUNT", "HOP p50 µs", "HOP p99 µs"
-        );
-        for s in latest.values() {
-            for t in &s.inputs {
-                println!(
-                    "{:<22} {:<24} {:>9.1} {:>10} {:>12.1} {:>12.1}",
-                    t.topic, s.instance, t.rate_hz, t.count, t.hop_p50_us, t.hop_p99_us
-                );
-            }
-        }
-        println!();
+        println!("{}", supervisor::render_topics(latest.values()));
         shown += 1;
         if args.count.is_some_and(|c| shown >= c) || node.wait(Duration::ZERO).is_err() {
             return Ok(ExitCode::SUCCESS);

@@ -241,6 +241,10 @@ pub struct ServiceStats {
     pub pid: u32,
     pub inputs: Vec<TopicStats>,
     pub sent: Vec<(String, u64)>,
+    /// Samples of this service's outputs that a subscriber missed because its buffer stayed
+    /// full: (topic, subscriber, count).
+    #[serde(default)]
+    pub skipped: Vec<(String, String, u64)>,
     pub stage_p50_ms: f64,
     pub stage_p99_ms: f64,
 }
@@ -299,6 +303,11 @@ impl Outputs {
             pid: std::process::id(),
             inputs: inputs.report(),
             sent: self.pubs.iter().zip(&self.sent).map(|(p, n)| (p.topic().to_string(), *n)).collect(),
+            skipped: self
+                .pubs
+                .iter()
+                .flat_map(|p| p.skips().iter().map(|(sub, n)| (p.topic().to_string(), sub.clone(), *n)))
+                .collect(),
             stage_p50_ms: percentile(&stage, 0.5) as f64 / 1e6,
             stage_p99_ms: percentile(&stage, 0.99) as f64 / 1e6,
         };
