@@ -269,11 +269,9 @@ fn a_truncated_file_is_named() {
     assert!(err.contains("trunc_S01.hdf5` as HDF5 (missing, truncated or not an HDF5 file)"), "{err}");
 }
 
-#[test]
-fn an_empty_activity_list_is_named() {
-    let s = Scratch::new();
-    let (rec, video) = copy_recording(&s, "acts");
-    edit(&rec, |f| {
+/// Rates every activity of the recording `Bad`, so none is usable.
+fn rate_every_activity_bad(rec: &Path) {
+    edit(rec, |f| {
         let ds = f.dataset("experiment-activities/activities/data").unwrap();
         let mut rows: Vec<hdf5::types::FixedAscii<500>> = ds.read_raw().unwrap();
         for r in rows.chunks_mut(4) {
@@ -282,8 +280,42 @@ fn an_empty_activity_list_is_named() {
         let n = rows.len() / 4;
         ds.write(&ndarray::Array2::from_shape_vec((n, 4), rows).unwrap()).unwrap();
     });
+}
+
+#[test]
+fn an_empty_activity_list_is_named() {
+    let s = Scratch::new();
+    let (rec, video) = copy_recording(&s, "acts");
+    rate_every_activity_bad(&rec);
     let err = rejected(&s, &rec, &video);
     assert!(err.contains("`/experiment-activities/activities/data` holds no usable activity"), "{err}");
+}
+
+/// In a folder of recordings, one without a usable activity gives no clip and is named; the
+/// others are prepared.
+#[test]
+fn a_recording_without_usable_activities_is_named_and_the_rest_prepared() {
+    let (_, world) = world();
+    let s = Scratch::new();
+    let dir = s.path("two");
+    std::fs::create_dir(&dir).unwrap();
+    for id in ["S00", "S01"] {
+        std::fs::copy(world.join(format!("{id}.hdf5")), dir.join(format!("{id}.hdf5"))).unwrap();
+        let video = format!("{id}_eye-tracking-video-world_frame.mp4");
+        std::fs::copy(world.join(&video), dir.join(&video)).unwrap();
+    }
+    rate_every_activity_bad(&dir.join("S01.hdf5"));
+    let out = s.path("clips.h5");
+    let o = s
+        .cmd(&["prepare", "--dir", dir.to_str().unwrap(), "--out", out.to_str().unwrap(), "--size", "16"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(stdout.contains("S01.hdf5: no usable activity, no clip"), "{stdout}");
+    let subject: Vec<u32> = hdf5::File::open(&out).unwrap().dataset("subject").unwrap().read_raw().unwrap();
+    assert!(!subject.is_empty());
+    assert!(subject.iter().all(|&s| s == 0), "clips of S01 were written");
 }
 
 #[test]

@@ -114,6 +114,9 @@ pub fn prepare(args: PrepareArgs) -> Result<ExitCode> {
         summary.per_split,
         mods.join(", ")
     );
+    for r in &summary.without_activities {
+        println!("{}: no usable activity, no clip", r.display());
+    }
     Ok(ExitCode::SUCCESS)
 }
 

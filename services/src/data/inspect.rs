@@ -9,10 +9,10 @@ use super::layout;
 use super::recording::Recording;
 
 /// Reads and cleans every stream mmsim uses that the recording has; the world camera's frame
-/// timestamps and the activities are required.
+/// timestamps are required. (The activities are read by each caller, which decides what a
+/// recording without a usable one means.)
 pub fn check_recording(rec: &Recording) -> Result<(), DataError> {
     rec.frame_timestamps()?;
-    rec.activities()?;
     let optional = layout::EMG
         .iter()
         .chain(layout::TACTILE.iter())

@@ -5,6 +5,8 @@
 //! `eye-tracking-video-world/frame_timestamp`), every modality resampled at those frames, the
 //! frames decoded (centre crop, area resize), and clips of `history + horizon` clock frames with
 //! a stride inside each activity. Then the split by subject and the training statistics.
+//! A recording none of whose activities is usable (every one rated Bad or Maybe, say) adds no
+//! clip and is named in the summary; only if no recording has one is that an error.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -65,6 +67,8 @@ pub struct Summary {
     pub per_split: BTreeMap<String, usize>,
     pub modalities: Vec<Modality>,
     pub stats: BTreeMap<Modality, Stats>,
+    /// Recordings that hold no usable activity, so gave no clip.
+    pub without_activities: Vec<PathBuf>,
 }
 
 /// Clip-clock frames: for each point of a uniform grid at `fps`, the nearest camera frame.
@@ -109,10 +113,20 @@ pub fn prepare(
     let t = geometry.frames();
     let mut all: Vec<Clip> = Vec::new();
     let mut modality_sets: Vec<BTreeSet<Modality>> = Vec::new();
+    let mut without_activities = Vec::new();
+    let mut no_activity_error = None;
     for src in sources {
         let rec = Recording::open(&src.recording)?;
         super::inspect::check_recording(&rec)?;
-        let segments = rec.activities()?;
+        let segments = match rec.activities() {
+            Err(e @ DataError::NoActivities { .. }) => {
+                tracing::warn!("{e}; the recording gives no clip");
+                without_activities.push(src.recording.clone());
+                no_activity_error.get_or_insert(e);
+                continue;
+            }
+            r => r?,
+        };
         let stamps = rec.frame_timestamps()?;
         let clock = frame_clock(&stamps, opts.fps);
         let times: Vec<f64> = clock.iter().map(|c| c.1).collect();
@@ -182,6 +196,11 @@ pub fn prepare(
             }
         }
     }
+    if let Some(e) = no_activity_error
+        && without_activities.len() == sources.len()
+    {
+        return Err(e);
+    }
     // Only the modalities every recording has can be trained on together.
     let common: Vec<Modality> = modality_sets
         .iter()
@@ -197,7 +216,7 @@ pub fn prepare(
     for c in &all {
         *per_split.entry(format!("{:?}", c.split).to_lowercase()).or_insert(0) += 1;
     }
-    Ok(Summary { clips: all.len(), per_split, modalities: common, stats })
+    Ok(Summary { clips: all.len(), per_split, modalities: common, stats, without_activities })
 }
 
 fn hwc_to_chw(hwc: &[u8], h: usize, w: usize) -> Vec<u8> {
