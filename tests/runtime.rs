@@ -68,6 +68,16 @@ fn tensors_of_several_shapes_and_dtypes_cross_three_processes_intact() {
         assert_eq!(service(&state, name)["state"], "exited", "{name}");
         assert_eq!(service(&state, name)["last_exit"], "exit 0", "{name}");
     }
+    // The final statistics are those each service published as it ended: they count every
+    // message, and no subscriber was skipped.
+    for (name, topic) in [("relay", "test/f"), ("sink", "relayed/i")] {
+        let inputs = state["stats"][name]["inputs"].as_array().unwrap_or_else(|| panic!("{name}: {state}"));
+        let t = inputs.iter().find(|t| t["topic"] == topic).unwrap();
+        assert_eq!(t["count"], 41, "{name} on {topic}: 40 messages and the end of the stream");
+    }
+    for name in ["source", "relay"] {
+        assert_eq!(state["stats"][name]["skipped"], serde_json::json!([]), "{name}");
+    }
 }
 
 #[test]

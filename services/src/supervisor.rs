@@ -333,6 +333,8 @@ impl Supervisor {
             }
         }
         self.shutdown()?;
+        // The services' last statistics, published as they ended.
+        self.drain_stats()?;
         let state = self.state(false);
         self.write_state(false)?;
         Ok(state)

@@ -168,8 +168,10 @@ fn replay(ctx: &Context, path: &std::path::Path) -> Result<(), ServiceError> {
         if TopicKind::of(&r.topic) == TopicKind::VideoContext {
             report.clips.push(r.header.clip_id);
         }
+        outputs.publish_stats_when_due(&inputs)?;
     }
     end_streams(&mut outputs)?;
+    outputs.publish_stats(&inputs)?;
     ctx.run.write_json("ingest.json", &report)?;
     tracing::info!(clips = report.clips.len(), file = %path.display(), "replay done");
     Ok(())
@@ -249,6 +251,7 @@ pub fn run(ctx: &Context) -> Result<(), ServiceError> {
                 },
             )?;
             report.clips.push(clip_id);
+            outputs.publish_stats_when_due(&inputs)?;
         }
         // A paced pass lasts one interval per clip: ending the streams at once would have the
         // services shut down beside the last clip still in flight, and time that instead.
@@ -258,6 +261,7 @@ pub fn run(ctx: &Context) -> Result<(), ServiceError> {
         ctx.run.write_json("ingest.json", &report)?;
     }
     end_streams(&mut outputs)?;
+    outputs.publish_stats(&inputs)?;
     ctx.run.write_json("ingest.json", &report)?;
     tracing::info!(clips = report.clips.len(), "ingest done");
     Ok(())

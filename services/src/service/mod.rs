@@ -139,6 +139,7 @@ impl Context {
             instance: self.instance.clone(),
             sent: vec![0; self.config.outputs.len()],
             stage_ns: VecDeque::new(),
+            next_stats: Instant::now() + STATS_INTERVAL,
         };
         Ok((inputs, outputs))
     }
@@ -257,6 +258,8 @@ pub struct Outputs {
     instance: String,
     sent: Vec<u64>,
     stage_ns: VecDeque<u64>,
+    /// When the statistics are next due.
+    next_stats: Instant,
 }
 
 impl Outputs {
@@ -294,7 +297,25 @@ impl Outputs {
         }
     }
 
-    fn publish_stats(&mut self, inputs: &Inputs) -> Result<(), ServiceError> {
+    /// Publishes the statistics if [`STATS_INTERVAL`] has passed since the last time; true if it
+    /// did. [`serve`] calls it on every wake-up; a service with its own loop calls it there.
+    pub fn publish_stats_when_due(&mut self, inputs: &Inputs) -> Result<bool, ServiceError> {
+        if Instant::now() < self.next_stats {
+            return Ok(false);
+        }
+        self.next_stats = Instant::now() + STATS_INTERVAL;
+        self.publish_stats(inputs)?;
+        Ok(true)
+    }
+
+    /// Time until the statistics are due.
+    fn until_stats(&self) -> Duration {
+        self.next_stats.saturating_duration_since(Instant::now())
+    }
+
+    /// Publishes the statistics now: at each interval, and once more as the service ends, so
+    /// the run's final table counts every message.
+    pub fn publish_stats(&mut self, inputs: &Inputs) -> Result<(), ServiceError> {
         let mut stage: Vec<u64> = self.stage_ns.iter().copied().collect();
         stage.sort_unstable();
         let doc = ServiceStats {
@@ -360,19 +381,20 @@ pub fn serve(inputs: &Inputs, outputs: &mut Outputs, handler: &mut impl Handler)
         guards.push(waitset.attach_notification(s.listener()).map_err(|e| iox(&e))?);
     }
     let stop_guard = waitset.attach_notification(&inputs.control).map_err(|e| iox(&e))?;
-    // The statistics tick is kept here, not as a WaitSet interval: a WaitSet reports intervals
-    // only when it times out, which a busy input prevents.
-    let mut next_tick = Instant::now() + STATS_INTERVAL;
+    let finish = |handler: &mut _, outputs: &mut Outputs| -> Result<(), ServiceError> {
+        Handler::on_stop(handler, inputs, outputs)?;
+        outputs.publish_stats(inputs)
+    };
     // Samples may have arrived before the WaitSet existed.
     for i in 0..inputs.subs.len() {
         if handler.on_input(inputs, outputs, i)? == Flow::Stop {
-            handler.on_stop(inputs, outputs)?;
-            return Ok(());
+            return finish(handler, outputs);
         }
     }
     loop {
-        let to_tick = next_tick.saturating_duration_since(Instant::now());
-        let timeout = handler.next_timeout().unwrap_or(Duration::MAX).min(to_tick);
+        // The statistics tick is kept here, not as a WaitSet interval: a WaitSet reports
+        // intervals only when it times out, which a busy input prevents.
+        let timeout = handler.next_timeout().unwrap_or(Duration::MAX).min(outputs.until_stats());
         let mut fired = vec![false; guards.len()];
         let mut stop = false;
         let result = waitset
@@ -401,8 +423,7 @@ pub fn serve(inputs: &Inputs, outputs: &mut Outputs, handler: &mut impl Handler)
             for i in 0..inputs.subs.len() {
                 handler.on_input(inputs, outputs, i)?;
             }
-            handler.on_stop(inputs, outputs)?;
-            return Ok(());
+            return finish(handler, outputs);
         }
         // A notification can be missed: for a moment, an iceoryx2 0.10 notifier does not reach a
         // listener that joins while it notifies (about one join in six; `examples/notify_race.rs`).
@@ -416,22 +437,18 @@ pub fn serve(inputs: &Inputs, outputs: &mut Outputs, handler: &mut impl Handler)
             }
             any = true;
             if handler.on_input(inputs, outputs, i)? == Flow::Stop {
-                handler.on_stop(inputs, outputs)?;
-                return Ok(());
+                return finish(handler, outputs);
             }
         }
-        let ticked = Instant::now() >= next_tick;
+        let ticked = outputs.publish_stats_when_due(inputs)?;
         if ticked {
-            next_tick = Instant::now() + STATS_INTERVAL;
-            outputs.publish_stats(inputs)?;
             handler.on_tick(inputs, outputs)?;
         }
         let expired = handler.next_timeout().is_some_and(|t| t.is_zero());
         if (expired || (!any && !ticked && handler.next_timeout().is_some()))
             && handler.on_timeout(inputs, outputs)? == Flow::Stop
         {
-            handler.on_stop(inputs, outputs)?;
-            return Ok(());
+            return finish(handler, outputs);
         }
     }
 }

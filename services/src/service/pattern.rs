@@ -52,7 +52,7 @@ fn send_pattern<T: Pattern>(
 /// `pattern-source`: sends `count` messages on every output, message `n` shaped
 /// `shapes[n % len]`, then one end-of-stream message.
 pub fn run_source(ctx: &Context) -> Result<(), ServiceError> {
-    let (_inputs, mut outputs) = ctx.ports()?;
+    let (inputs, mut outputs) = ctx.ports()?;
     ctx.mark_ready()?;
     outputs.handshake()?;
     let cfg = &ctx.config;
@@ -68,6 +68,7 @@ pub fn run_source(ctx: &Context) -> Result<(), ServiceError> {
             }
             outputs.note_sent(o);
         }
+        outputs.publish_stats_when_due(&inputs)?;
         if !interval.is_zero() {
             // Pace against the start so the rate does not drift; a stop request ends the wait.
             let due = start + interval * (n as u32 + 1);
@@ -84,6 +85,7 @@ pub fn run_source(ctx: &Context) -> Result<(), ServiceError> {
             AnyPublisher::F32(p) => send_pattern(p, cfg.count, &eos, FLAG_END_OF_STREAM)?,
         }
     }
+    outputs.publish_stats(&inputs)?;
     tracing::info!(count = cfg.count, "pattern source done");
     Ok(())
 }
