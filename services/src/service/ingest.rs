@@ -171,7 +171,7 @@ fn replay(ctx: &Context, path: &std::path::Path) -> Result<(), ServiceError> {
         outputs.publish_stats_when_due(&inputs)?;
     }
     end_streams(&mut outputs)?;
-    outputs.publish_stats(&inputs)?;
+    outputs.publish_final_stats(&inputs);
     ctx.run.write_json("ingest.json", &report)?;
     tracing::info!(clips = report.clips.len(), file = %path.display(), "replay done");
     Ok(())
@@ -261,7 +261,7 @@ pub fn run(ctx: &Context) -> Result<(), ServiceError> {
         ctx.run.write_json("ingest.json", &report)?;
     }
     end_streams(&mut outputs)?;
-    outputs.publish_stats(&inputs)?;
+    outputs.publish_final_stats(&inputs);
     ctx.run.write_json("ingest.json", &report)?;
     tracing::info!(clips = report.clips.len(), "ingest done");
     Ok(())

@@ -313,9 +313,15 @@ impl Outputs {
         self.next_stats.saturating_duration_since(Instant::now())
     }
 
-    /// Publishes the statistics now: at each interval, and once more as the service ends, so
-    /// the run's final table counts every message.
-    pub fn publish_stats(&mut self, inputs: &Inputs) -> Result<(), ServiceError> {
+    /// Publishes the statistics once more as the service ends, so the run's final table counts
+    /// every message. Its work is done by then: a failure is logged, not returned.
+    pub fn publish_final_stats(&mut self, inputs: &Inputs) {
+        if let Err(e) = self.publish_stats(inputs) {
+            tracing::warn!("the last statistics were not published: {e}");
+        }
+    }
+
+    fn publish_stats(&mut self, inputs: &Inputs) -> Result<(), ServiceError> {
         let mut stage: Vec<u64> = self.stage_ns.iter().copied().collect();
         stage.sort_unstable();
         let doc = ServiceStats {
@@ -383,7 +389,8 @@ pub fn serve(inputs: &Inputs, outputs: &mut Outputs, handler: &mut impl Handler)
     let stop_guard = waitset.attach_notification(&inputs.control).map_err(|e| iox(&e))?;
     let finish = |handler: &mut _, outputs: &mut Outputs| -> Result<(), ServiceError> {
         Handler::on_stop(handler, inputs, outputs)?;
-        outputs.publish_stats(inputs)
+        outputs.publish_final_stats(inputs);
+        Ok(())
     };
     // Samples may have arrived before the WaitSet existed.
     for i in 0..inputs.subs.len() {

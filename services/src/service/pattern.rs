@@ -85,7 +85,7 @@ pub fn run_source(ctx: &Context) -> Result<(), ServiceError> {
             AnyPublisher::F32(p) => send_pattern(p, cfg.count, &eos, FLAG_END_OF_STREAM)?,
         }
     }
-    outputs.publish_stats(&inputs)?;
+    outputs.publish_final_stats(&inputs);
     tracing::info!(count = cfg.count, "pattern source done");
     Ok(())
 }
