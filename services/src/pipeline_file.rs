@@ -114,6 +114,24 @@ fn check_files(p: &Pipeline, problems: &mut Problems) {
                 continue;
             }
         };
+        // A checkpoint trained on some modalities has no encoder for the others: say so.
+        let trained = model::checkpoint::load_config(dir).ok().map(|c| c.modalities);
+        if let (Some(m), Some(trained)) = (s.modality, &trained)
+            && s.kind == ServiceKind::Encoder
+            && !trained.contains(&m)
+        {
+            let names: Vec<&str> = trained.iter().map(|m| m.name()).collect();
+            problems.push(
+                &[Key("service"), Index(i), Key("modality")],
+                format!(
+                    "the checkpoint `{}` was trained without `{m}` (its modalities: {}); expected `enabled = false` for `{}`, or a checkpoint trained with `{m}`",
+                    dir.display(),
+                    names.join(", "),
+                    s.name
+                ),
+            );
+            continue;
+        }
         for part in checkpoint_parts(s.kind, s.modality) {
             let file = dir.join(&part);
             if !file.is_file() {
@@ -127,5 +145,35 @@ fn check_files(p: &Pipeline, problems: &mut Problems) {
                 );
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use shared_types::Modality;
+
+    /// An encoder for a modality the checkpoint was not trained on is refused with the reason,
+    /// the checkpoint's modalities and the fix.
+    #[test]
+    fn an_encoder_the_checkpoint_was_not_trained_with_is_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut cfg = model::config::SimulatorConfig::preset("tiny").unwrap();
+        cfg.modalities = vec![Modality::HandPose, Modality::BodyPose];
+        std::fs::create_dir(dir.path().join("ckpt")).unwrap();
+        model::checkpoint::save_config(&cfg, &dir.path().join("ckpt")).unwrap();
+        let file = dir.path().join("pipeline.toml");
+        std::fs::write(
+            &file,
+            "[run]\ncheckpoint = \"ckpt\"\n\n[[service]]\nname = \"source\"\nkind = \"pattern-source\"\noutputs = [\"sensor/emg\"]\nshapes = [[12, 16]]\n\n[[service]]\nname = \"encoder-emg\"\nkind = \"encoder\"\nmodality = \"emg\"\ninputs = [\"sensor/emg\"]\noutputs = [\"feature/emg\"]\n",
+        )
+        .unwrap();
+        let err = load(&file).unwrap_err().to_string();
+        assert!(
+            err.contains("`service[1].modality`: the checkpoint `")
+                && err.contains("ckpt` was trained without `emg` (its modalities: hand_pose, body_pose); expected `enabled = false` for `encoder-emg`"),
+            "{err}"
+        );
+        assert!(!err.contains("does not exist"), "one problem, not two: {err}");
     }
 }
