@@ -141,6 +141,20 @@ fn a_full_run_scores_every_clip_and_writes_the_report() {
     assert!(md.contains("| MSE ↓ |") && md.contains("Temporal drift"), "{md}");
     assert!(report.join("drift.png").is_file());
     assert_eq!(std::fs::read_dir(report.join("strips")).unwrap().count(), 6);
+    // `mmsim compare` pairs the report with itself clip by clip: no difference, no wins.
+    let out =
+        s.cmd(&["compare", report.to_str().unwrap(), report.to_str().unwrap(), "--json"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let c: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(c["paired"], 6);
+    for m in c["metrics"].as_array().unwrap() {
+        assert_eq!(m["difference"]["mean"], 0.0, "{m}");
+        assert_eq!((m["a_better"].as_u64(), m["b_better"].as_u64()), (Some(0), Some(0)), "{m}");
+    }
+    let out = s.cmd(&["compare", report.to_str().unwrap(), p.to_str().unwrap()]).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("pipeline.toml` is not a scores file"), "{err}");
 }
 
 #[test]

@@ -26,6 +26,8 @@ pub enum Command {
     Replay(ReplayArgs),
     /// Run a pipeline over a split in batch and write its metric table
     Eval(EvalArgs),
+    /// Compare two evaluations of one split clip by clip (the report directories or their scores.json)
+    Compare(CompareArgs),
     /// The paper's missing-modality tables, by stopping and starting encoders of a running pipeline
     Robustness(RobustnessArgs),
     /// List the services of the latest (or given) run: state, PID, restarts
@@ -380,6 +382,17 @@ pub struct EvalArgs {
     pub report: Option<PathBuf>,
     #[arg(long)]
     pub quiet: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct CompareArgs {
+    /// The first evaluation (A)
+    pub a: PathBuf,
+    /// The second evaluation (B)
+    pub b: PathBuf,
+    /// Print JSON instead of a Markdown table
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Args)]

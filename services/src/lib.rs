@@ -20,6 +20,7 @@ pub mod batches;
 pub mod bench;
 pub mod cli;
 pub mod commands;
+pub mod compare;
 pub mod data;
 pub mod doctor;
 pub mod geometry;

@@ -16,6 +16,7 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
         Command::Up(args) => runtime::up(args),
         Command::Replay(args) => runtime::replay(args),
         Command::Eval(args) => runtime::eval(args),
+        Command::Compare(args) => crate::compare::run(&args.a, &args.b, args.json),
         Command::Robustness(args) => {
             let pipeline = crate::pipeline_file::load(&args.pipeline)?;
             let path = crate::robustness::run(pipeline, args.clips, &args.out, args.quiet)?;
