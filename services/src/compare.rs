@@ -37,12 +37,12 @@ pub struct Comparison {
 
 /// Compares the clips `a` and `b` both scored.
 pub fn compare(a: &ScoresFile, b: &ScoresFile) -> Comparison {
-    let by_id = |f: &ScoresFile| -> std::collections::BTreeMap<u64, ClipScores> {
-        f.clips.iter().map(|c| (c.scores.clip_id, c.scores.clone())).collect()
-    };
+    fn by_id(f: &ScoresFile) -> std::collections::BTreeMap<u64, &ClipScores> {
+        f.clips.iter().map(|c| (c.scores.clip_id, &c.scores)).collect()
+    }
     let (a, b) = (by_id(a), by_id(b));
     let pairs: Vec<(&ClipScores, &ClipScores)> =
-        a.iter().filter_map(|(id, x)| b.get(id).map(|y| (x, y))).collect();
+        a.iter().filter_map(|(id, x)| b.get(id).map(|y| (*x, *y))).collect();
     let metric = |metric: &'static str, get: fn(&ClipScores) -> f64, lower_is_better: bool| {
         let (xa, xb): (Vec<f64>, Vec<f64>) = pairs.iter().map(|(x, y)| (get(x), get(y))).unzip();
         let diff: Vec<f64> = xa.iter().zip(&xb).map(|(x, y)| x - y).collect();

@@ -115,12 +115,13 @@ fn check_files(p: &Pipeline, problems: &mut Problems) {
             }
         };
         // A checkpoint trained on some modalities has no encoder for the others: say so.
-        let trained = model::checkpoint::load_config(dir).ok().map(|c| c.modalities);
-        if let (Some(m), Some(trained)) = (s.modality, &trained)
-            && s.kind == ServiceKind::Encoder
-            && !trained.contains(&m)
+        // (Only encoders read the checkpoint's configuration here.)
+        if s.kind == ServiceKind::Encoder
+            && let Some(m) = s.modality
+            && let Ok(cfg) = model::checkpoint::load_config(dir)
+            && !cfg.modalities.contains(&m)
         {
-            let names: Vec<&str> = trained.iter().map(|m| m.name()).collect();
+            let names: Vec<&str> = cfg.modalities.iter().map(|m| m.name()).collect();
             problems.push(
                 &[Key("service"), Index(i), Key("modality")],
                 format!(
