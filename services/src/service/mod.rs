@@ -417,11 +417,10 @@ pub fn serve(inputs: &Inputs, outputs: &mut Outputs, handler: &mut impl Handler)
                 timeout,
             )
             .map_err(|e| iox(&e))?;
-        if matches!(
-            result,
-            iceoryx2::waitset::WaitSetRunResult::TerminationRequest
-                | iceoryx2::waitset::WaitSetRunResult::Interrupt
-        ) {
+        // `Interrupt` is any signal that cut the wait short, a SIGCONT after SIGSTOP included
+        // (epoll_wait fails with EINTR then, handler or not: signal(7)). SIGINT and SIGTERM are
+        // answered as `TerminationRequest` by the next wait, so an interrupt is not a stop.
+        if result == iceoryx2::waitset::WaitSetRunResult::TerminationRequest {
             stop = true;
         }
         if stop {
