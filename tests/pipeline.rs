@@ -204,6 +204,66 @@ fn a_killed_encoder_never_stalls_the_pipeline_and_the_masks_record_it() {
     }
 }
 
+/// The scorer's count of predicted clips in a `state.json`.
+fn predicted_count(state: &Value) -> u64 {
+    state["stats"]
+        .get("scorer")
+        .and_then(|sc| {
+            sc["inputs"].as_array()?.iter().find(|t| t["topic"] == "video/predicted")?["count"].as_u64()
+        })
+        .unwrap_or(0)
+}
+
+#[test]
+fn a_frozen_encoder_stalls_ingest_once_and_rejoins_when_it_thaws() {
+    let f = fixture();
+    let s = Scratch::new();
+    // A stopped process keeps its ports: ingest finds its buffer full and waits the stall
+    // timeout, once; fusion waits the deadline for its features, clip after clip. Clips about
+    // 0.4 s apart, so that ingest is still streaming when the encoder thaws.
+    let p = s.write(
+        "pipeline.toml",
+        &pipeline(f, "1.0", "never", "")
+            .replace("deadline_ms = 600", "deadline_ms = 600\nstall_timeout_ms = 1500"),
+    );
+    let mut up = s.up(&p, &["--clips", "30"]);
+    let state = s.wait_state(Duration::from_secs(120), |st| predicted_count(st) >= 4);
+    let emg = pid_of(&state, "encoder-emg").unwrap();
+    signal(emg, Signal::SIGSTOP);
+    let frozen_at = predicted_count(&state);
+    s.wait_state(Duration::from_secs(120), |st| predicted_count(st) >= frozen_at + 8);
+    signal(emg, Signal::SIGCONT);
+    let status = wait_child(&mut up, Duration::from_secs(180), || s.up_log());
+    assert!(status.success(), "{}", s.up_log());
+    let sc = scores(&s);
+    let mut ids = ingested(&s);
+    ids.sort_unstable();
+    assert_eq!(scored_ids(&sc), ids, "no clip is dropped by the pipeline");
+    let mut clips: Vec<&Value> = sc["clips"].as_array().unwrap().iter().collect();
+    clips.sort_by_key(|c| c["clip_id"].as_u64());
+    let all = "hand_pose+hand_force+body_pose+emg";
+    let without: Vec<&&Value> = clips.iter().filter(|c| c["modalities"] != all).collect();
+    assert!(without.len() >= 3, "clips while it was frozen are fused without EMG");
+    assert!(
+        without.iter().all(|c| c["modalities"] == "hand_pose+hand_force+body_pose"),
+        "only EMG is missing"
+    );
+    assert_eq!(clips.last().unwrap()["modalities"], all, "thawed, it rejoins; log:\n{}", s.up_log());
+    // Ingest skipped it for several clips but waited for it once.
+    let state = s.state().unwrap();
+    let skipped: u64 = state["stats"]["ingest"]["skipped"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|e| e[0] == "sensor/emg" && e[1] == "encoder-emg")
+        .map(|e| e[2].as_u64().unwrap())
+        .sum();
+    assert!(skipped >= 3, "{state}");
+    let log = std::fs::read_to_string(s.run_dir().join("logs/ingest.log")).unwrap();
+    let waits = log.lines().filter(|l| l.contains("kept its buffer full")).count();
+    assert_eq!(waits, 1, "ingest waited the stall timeout once:\n{log}");
+}
+
 #[test]
 fn a_live_swap_loses_no_clip() {
     let f = fixture();

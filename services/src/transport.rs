@@ -10,7 +10,7 @@
 //! ([`EVENT_HELLO`]) until every planned consumer has answered on its own event id
 //! ([`ack_event`]), after attaching.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::mem::MaybeUninit;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -164,16 +164,56 @@ pub struct TensorPublisher<T: Element> {
     consumers: usize,
     sequence: u64,
     stall_timeout: Duration,
-    /// Receiver ports the backpressure handler skipped during the send in progress.
-    skipped: Arc<Mutex<Vec<u128>>>,
+    /// What the backpressure handler saw of the full buffers, shared with it.
+    pressure: Arc<Mutex<Pressure>>,
     /// Samples skipped so far, by the name of the subscriber that missed them.
     skips: BTreeMap<String, u64>,
 }
 
+/// The subscribers whose buffers were full, as the backpressure handler records them.
+#[derive(Default)]
+struct Pressure {
+    /// Subscribers that kept their buffer full for a whole stall timeout and have not had room
+    /// at any send since: they are skipped at once while full, not waited for again.
+    lagging: BTreeSet<u128>,
+    /// Subscribers found full during the send in progress.
+    full: BTreeSet<u128>,
+    /// Of those, the ones skipped, and whether each began lagging with this sample.
+    skipped: Vec<(u128, bool)>,
+}
+
+impl Pressure {
+    /// The backpressure handler: wait for a full subscriber up to `stall_timeout`, once.
+    fn on_full(&mut self, info: &BackpressureInfo, stall_timeout: Duration) -> BackpressureAction {
+        let port = info.receiver_port_id;
+        self.full.insert(port);
+        if self.lagging.contains(&port) {
+            self.skipped.push((port, false));
+            BackpressureAction::DiscardData
+        } else if info.elapsed_time >= stall_timeout {
+            self.lagging.insert(port);
+            self.skipped.push((port, true));
+            BackpressureAction::DiscardData
+        } else {
+            BackpressureAction::Retry
+        }
+    }
+
+    /// After a send: a lagging subscriber that had room for it is lagging no more. Returns
+    /// the send's skips and the subscribers that caught up.
+    fn end_send(&mut self) -> (Vec<(u128, bool)>, Vec<u128>) {
+        let full = std::mem::take(&mut self.full);
+        let caught_up: Vec<u128> = self.lagging.iter().copied().filter(|p| !full.contains(p)).collect();
+        self.lagging.retain(|p| full.contains(p));
+        (std::mem::take(&mut self.skipped), caught_up)
+    }
+}
+
 impl<T: Element> TensorPublisher<T> {
     /// Opens the topic and a publisher sized for its worst case. A subscriber whose buffer stays
-    /// full for `stall_timeout` is skipped for that sample (and the skip is logged, naming the
-    /// subscriber's service), so a hung or dead consumer cannot stall the pipeline.
+    /// full for `stall_timeout` is skipped for that sample (and logged, by its service's name),
+    /// and then skipped at once at every send that finds it still full, until it has room
+    /// again: a hung or dead consumer stalls the pipeline once, not once a sample.
     pub fn open(node: &Node<Ipc>, spec: &TopicSpec, stall_timeout: Duration) -> Result<Self, TransportError> {
         let topic = Topic::<T>::open(node, spec)?;
         let port_err = |role, e: &dyn std::fmt::Debug| TransportError::Port {
@@ -181,22 +221,17 @@ impl<T: Element> TensorPublisher<T> {
             role,
             cause: format!("{e:?}"),
         };
-        let skipped = Arc::new(Mutex::new(Vec::new()));
-        let skips = skipped.clone();
+        let pressure = Arc::new(Mutex::new(Pressure::default()));
+        let handler = pressure.clone();
         let port = topic
             .pubsub
             .publisher_builder()
             .initial_max_slice_len(spec.max_elements.max(1))
             .allocation_strategy(AllocationStrategy::Static)
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            // Skips are logged after the send, where the topic's subscriber list can name them.
             .set_backpressure_handler(move |info: &BackpressureInfo| {
-                if info.elapsed_time < stall_timeout {
-                    BackpressureAction::Retry
-                } else {
-                    // Logged after the send, where the topic's subscriber list can name it.
-                    skips.lock().expect("not poisoned").push(info.receiver_port_id);
-                    BackpressureAction::DiscardData
-                }
+                handler.lock().expect("not poisoned").on_full(info, stall_timeout)
             })
             .create()
             .map_err(|e| port_err("publisher", &e))?;
@@ -211,7 +246,7 @@ impl<T: Element> TensorPublisher<T> {
             consumers: spec.consumers.len(),
             sequence: 0,
             stall_timeout,
-            skipped,
+            pressure,
             skips: BTreeMap::new(),
         })
     }
@@ -234,14 +269,23 @@ impl<T: Element> TensorPublisher<T> {
         name
     }
 
-    /// Logs the subscribers skipped by the last send, each by the name of its node.
+    /// Counts the subscribers skipped by the last send, each by the name of its node, and logs
+    /// those that began lagging or caught up.
     fn report_skips(&mut self) {
-        let skipped = std::mem::take(&mut *self.skipped.lock().expect("not poisoned"));
-        for port in skipped {
+        let (skipped, caught_up) = self.pressure.lock().expect("not poisoned").end_send();
+        for (port, began) in skipped {
             let owner = self.subscriber_name(port).unwrap_or_else(|| "(no longer listed)".into());
-            tracing::warn!(topic = %self.topic.name, subscriber = %owner, port,
-                "a subscriber kept its buffer full for {:?}; skipping it for this sample", self.stall_timeout);
+            if began {
+                tracing::warn!(topic = %self.topic.name, subscriber = %owner, port,
+                    "a subscriber kept its buffer full for {:?}; skipping it until it has room again",
+                    self.stall_timeout);
+            }
             *self.skips.entry(owner).or_default() += 1;
+        }
+        // (One that is no longer listed has left the topic: nothing to say.)
+        for (port, owner) in caught_up.into_iter().filter_map(|p| Some((p, self.subscriber_name(p)?))) {
+            tracing::info!(topic = %self.topic.name, subscriber = %owner, port,
+                "a lagging subscriber has room again; waiting for it as for the others");
         }
     }
 
@@ -723,17 +767,31 @@ mod tests {
         let laggard = node(&run, "laggard");
         let sub = TensorSubscriber::<u8>::open(&laggard, &s, None).unwrap();
         let n = node(&run, "pub");
-        let mut p = TensorPublisher::<u8>::open(&n, &s, Duration::from_millis(20)).unwrap();
+        const STALL: Duration = Duration::from_millis(500);
+        let mut p = TensorPublisher::<u8>::open(&n, &s, STALL).unwrap();
         assert_eq!(p.subscriber_name(sub.port.id().value()).as_deref(), Some("laggard"));
         p.port.update_connections().unwrap();
         sub.port.update_connections().unwrap();
-        // The buffer holds 4: the first 4 are delivered, each later one waits 20 ms and is skipped.
-        for i in 0..6 {
-            p.publish(TensorHeader::new(i, DType::U8, &[1]), &[i as u8]).unwrap();
-        }
-        assert_eq!(p.skips(), &BTreeMap::from([("laggard".to_string(), 2)]));
-        let got: Vec<u64> =
-            std::iter::from_fn(|| sub.receive().unwrap()).map(|r| r.header().clip_id).collect();
-        assert_eq!(got, [0, 1, 2, 3]);
+        let publish = |p: &mut TensorPublisher<u8>, ids: std::ops::Range<u64>| {
+            let t = Instant::now();
+            for i in ids {
+                p.publish(TensorHeader::new(i, DType::U8, &[1]), &[i as u8]).unwrap();
+            }
+            t.elapsed()
+        };
+        let received = || -> Vec<u64> {
+            std::iter::from_fn(|| sub.receive().unwrap()).map(|r| r.header().clip_id).collect()
+        };
+        // The buffer holds 4: the first 4 are delivered, the 5th waits the stall timeout and is
+        // skipped, and the ten after it are skipped at once (waiting for each would take 5 s).
+        let took = publish(&mut p, 0..15);
+        assert!(took >= STALL && took < 4 * STALL, "waited once, not once a sample: {took:?}");
+        assert_eq!(p.skips(), &BTreeMap::from([("laggard".to_string(), 11)]));
+        assert_eq!(received(), [0, 1, 2, 3]);
+        // Drained, it has room for the next sample and is waited for again once it is full.
+        assert!(publish(&mut p, 15..19) < STALL, "room for four");
+        assert!(publish(&mut p, 19..20) >= STALL, "full again: waited for");
+        assert_eq!(p.skips()["laggard"], 12);
+        assert_eq!(received(), [15, 16, 17, 18]);
     }
 }
