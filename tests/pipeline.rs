@@ -265,6 +265,45 @@ fn a_frozen_encoder_stalls_ingest_once_and_rejoins_when_it_thaws() {
 }
 
 #[test]
+fn a_hung_encoder_is_killed_by_the_watchdog_and_restarted() {
+    let f = fixture();
+    let s = Scratch::new();
+    // Frozen for good this time: no statistics, no CPU time. The watchdog kills it after 3 s,
+    // and `restart = "on-failure"` brings a new one.
+    let p = s.write(
+        "pipeline.toml",
+        &pipeline(f, "1.0", "on-failure", "")
+            .replace("deadline_ms = 600", "deadline_ms = 600\nstall_timeout_ms = 1500")
+            .replace("hang_timeout_ms = 30000", "hang_timeout_ms = 3000"),
+    );
+    let mut up = s.up(&p, &["--clips", "30"]);
+    let state = s.wait_state(Duration::from_secs(120), |st| predicted_count(st) >= 4);
+    signal(pid_of(&state, "encoder-emg").unwrap(), Signal::SIGSTOP);
+    let status = wait_child(&mut up, Duration::from_secs(180), || s.up_log());
+    assert!(status.success(), "the restarted encoder ended with the stream; log:\n{}", s.up_log());
+    let state = s.state().unwrap();
+    let emg = service(&state, "encoder-emg");
+    assert_eq!(emg["restarts"], 1, "{emg}");
+    let log = s.up_log();
+    assert!(log.contains("hung: stopped by a signal"), "{log}");
+    let sc = scores(&s);
+    let mut ids = ingested(&s);
+    ids.sort_unstable();
+    assert_eq!(scored_ids(&sc), ids, "no clip is dropped by the pipeline");
+    let mut clips: Vec<&Value> = sc["clips"].as_array().unwrap().iter().collect();
+    clips.sort_by_key(|c| c["clip_id"].as_u64());
+    assert!(
+        clips.iter().any(|c| c["modalities"] == "hand_pose+hand_force+body_pose"),
+        "fused without EMG while hung"
+    );
+    assert_eq!(
+        clips.last().unwrap()["modalities"],
+        "hand_pose+hand_force+body_pose+emg",
+        "the new encoder serves"
+    );
+}
+
+#[test]
 fn a_live_swap_loses_no_clip() {
     let f = fixture();
     let s = Scratch::new();

@@ -128,6 +128,29 @@ struct Instance {
     name: String,
     child: Child,
     notifier: Option<Notifier<Ipc>>,
+    /// The last sign of life the hang watchdog saw: statistics published or CPU time used.
+    alive: Liveness,
+    /// Set when the watchdog killed it, with why.
+    hung: Option<String>,
+}
+
+/// What the hang watchdog last saw of a process, and when it changed.
+struct Liveness {
+    at: Instant,
+    cpu_ticks: Option<u64>,
+    stats_seen: u64,
+}
+
+/// A process's user plus system CPU time in clock ticks, and its state letter (`T` when
+/// stopped), from `/proc/<pid>/stat`.
+fn cpu_and_state(pid: u32) -> Option<(u64, char)> {
+    let stat = fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // The command name may hold spaces and parentheses: the fields start after the last `)`.
+    let fields: Vec<&str> = stat[stat.rfind(')')? + 1..].split_whitespace().collect();
+    let state = fields.first()?.chars().next()?;
+    // Fields 14 and 15 of proc(5), counted from the state (field 3).
+    let ticks = fields.get(11)?.parse::<u64>().ok()? + fields.get(12)?.parse::<u64>().ok()?;
+    Some((ticks, state))
 }
 
 struct Slot {
@@ -164,6 +187,8 @@ pub struct Supervisor {
     slots: Vec<Slot>,
     stats: TensorSubscriber<u8>,
     latest_stats: BTreeMap<String, ServiceStats>,
+    /// Statistics documents received, by instance (the hang watchdog's sign of life).
+    stats_received: BTreeMap<String, u64>,
     socket: UnixListener,
     swaps: Vec<PendingSwap>,
     cleanups: Vec<String>,
@@ -222,6 +247,7 @@ impl Supervisor {
             slots,
             stats,
             latest_stats: BTreeMap::new(),
+            stats_received: BTreeMap::new(),
             socket,
             swaps: Vec::new(),
             cleanups: Vec::new(),
@@ -274,7 +300,8 @@ impl Supervisor {
         })?;
         tracing::info!(service = %config.name, %instance, pid = child.id(), "started");
         let notifier = self.control_notifier(instance);
-        Ok(Instance { name: instance.to_string(), child, notifier })
+        let alive = Liveness { at: Instant::now(), cpu_ticks: None, stats_seen: 0 };
+        Ok(Instance { name: instance.to_string(), child, notifier, alive, hung: None })
     }
 
     fn control_notifier(&self, instance: &str) -> Option<Notifier<Ipc>> {
@@ -317,6 +344,7 @@ impl Supervisor {
             self.serve_control()?;
             self.progress_swaps()?;
             self.drain_stats()?;
+            self.watch_hangs();
             let state = self.state(true);
             self.write_state(true)?;
             if self.options.live && self.last_live.elapsed() >= Duration::from_secs(1) {
@@ -346,7 +374,10 @@ impl Supervisor {
             let Some(inst) = &mut slot.current else { continue };
             let Ok(Some(status)) = inst.child.try_wait() else { continue };
             died = true;
-            let how = describe_exit(status);
+            let how = match &inst.hung {
+                Some(why) => format!("{why}; killed ({})", describe_exit(status)),
+                None => describe_exit(status),
+            };
             tracing::info!(service = %slot.config.name, instance = %inst.name, %how, "exited");
             slot.status.last_exit = Some(how);
             slot.status.pid = None;
@@ -621,10 +652,45 @@ impl Supervisor {
         self.stats.drain_events()?;
         while let Some(r) = self.stats.receive()? {
             if let Ok(doc) = serde_json::from_slice::<ServiceStats>(r.payload()) {
+                *self.stats_received.entry(doc.instance.clone()).or_default() += 1;
                 self.latest_stats.insert(doc.instance.clone(), doc);
             }
         }
         Ok(())
+    }
+
+    /// The hang watchdog: a service that has published no statistics and used no CPU time for
+    /// `[run].hang_timeout_ms` is killed (a stopped process, or one blocked for good); reaping
+    /// it then applies its restart policy. A busy service uses CPU time, an idle one publishes
+    /// statistics every second.
+    fn watch_hangs(&mut self) {
+        let timeout = Duration::from_millis(self.pipeline.run.hang_timeout_ms);
+        if timeout.is_zero() {
+            return;
+        }
+        for slot in &mut self.slots {
+            let Some(inst) = &mut slot.current else { continue };
+            if inst.hung.is_some() {
+                continue;
+            }
+            let seen = self.stats_received.get(&inst.name).copied().unwrap_or(0);
+            let now = cpu_and_state(inst.child.id());
+            let a = &mut inst.alive;
+            if seen != a.stats_seen || now.map(|(t, _)| t) != a.cpu_ticks {
+                *a = Liveness { at: Instant::now(), cpu_ticks: now.map(|(t, _)| t), stats_seen: seen };
+                continue;
+            }
+            if a.at.elapsed() < timeout {
+                continue;
+            }
+            let why = match now {
+                Some((_, 'T' | 't')) => "hung: stopped by a signal".to_string(),
+                _ => format!("hung: no statistics and no CPU time for {timeout:?}"),
+            };
+            tracing::error!(service = %slot.config.name, instance = %inst.name, %why, "killing it");
+            let _ = kill(Pid::from_raw(inst.child.id() as i32), Signal::SIGKILL);
+            inst.hung = Some(why);
+        }
     }
 
     /// The stop ladder: stop event, SIGTERM, SIGKILL; then every resource of the run is removed.

@@ -38,6 +38,11 @@ pub struct RunSection {
     /// Each rung of the stop ladder (stop event, SIGTERM, SIGKILL) waits at most this long.
     #[serde(default = "default_stop_timeout_ms")]
     pub stop_timeout_ms: u64,
+    /// A service that publishes no statistics and uses no CPU time for this long is hung (a
+    /// stopped or deadlocked process): the supervisor kills it and its restart policy applies.
+    /// 0 turns the watchdog off.
+    #[serde(default = "default_hang_timeout_ms")]
+    pub hang_timeout_ms: u64,
     /// Stream at most this many clips, then end the run.
     pub clips: Option<u64>,
     /// Directory for the run's report (metric table, frame strips, drift plot).
@@ -55,6 +60,9 @@ fn default_stall_timeout_ms() -> u64 {
 }
 fn default_stop_timeout_ms() -> u64 {
     2000
+}
+fn default_hang_timeout_ms() -> u64 {
+    30_000
 }
 
 /// One `[[service]]` table.
@@ -512,6 +520,16 @@ fn check(raw: &PipelineFile, p: &mut Problems) -> Pipeline {
     range_check(p, &[Key("run"), Key("deadline_ms")], run.deadline_ms, 1, 600_000);
     range_check(p, &[Key("run"), Key("stall_timeout_ms")], run.stall_timeout_ms, 10, 3_600_000);
     range_check(p, &[Key("run"), Key("stop_timeout_ms")], run.stop_timeout_ms, 10, 600_000);
+    // A publisher waiting out a stall timeout publishes no statistics meanwhile.
+    if run.hang_timeout_ms != 0 && run.hang_timeout_ms <= run.stall_timeout_ms {
+        p.push(
+            &[Key("run"), Key("hang_timeout_ms")],
+            format!(
+                "{} is not above `stall_timeout_ms` ({}): a service waiting out a stall would be killed as hung; expected more, or 0 for no watchdog",
+                run.hang_timeout_ms, run.stall_timeout_ms
+            ),
+        );
+    }
     if let Some(c) = run.clips {
         range_check(p, &[Key("run"), Key("clips")], c, 1, u64::MAX);
     }
@@ -863,6 +881,15 @@ restart = "never"
         assert_eq!(ps[0].path, "run.deadline_ms");
         assert_eq!(ps[0].line, Some(4));
         assert!(ps[0].message.contains("0 is out of range; expected 1 to 600000"));
+    }
+
+    #[test]
+    fn a_watchdog_shorter_than_a_stall_is_rejected() {
+        let ps = problems(&GOOD.replace("seed = 3", "seed = 3\nhang_timeout_ms = 5000"));
+        assert_eq!(ps[0].path, "run.hang_timeout_ms");
+        assert!(ps[0].message.contains("5000 is not above `stall_timeout_ms` (10000)"), "{}", ps[0].message);
+        let off = GOOD.replace("seed = 3", "seed = 3\nhang_timeout_ms = 0");
+        assert_eq!(parse("p.toml", &off).unwrap().run.hang_timeout_ms, 0);
     }
 
     #[test]
