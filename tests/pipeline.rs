@@ -304,6 +304,33 @@ fn a_hung_encoder_is_killed_by_the_watchdog_and_restarted() {
 }
 
 #[test]
+fn a_service_whose_streams_have_ended_is_not_restarted() {
+    let f = fixture();
+    let s = Scratch::new();
+    // Frozen until after ingest has sent its 12 clips (about 5 s): the watchdog kills it then,
+    // and a new encoder would wait for a stream that has ended.
+    let p = s.write(
+        "pipeline.toml",
+        &pipeline(f, "1.0", "on-failure", "")
+            .replace("deadline_ms = 600", "deadline_ms = 600\nstall_timeout_ms = 1500")
+            .replace("hang_timeout_ms = 30000", "hang_timeout_ms = 8000"),
+    );
+    let mut up = s.up(&p, &["--clips", "12"]);
+    let state = s.wait_state(Duration::from_secs(120), |st| predicted_count(st) >= 2);
+    signal(pid_of(&state, "encoder-emg").unwrap(), Signal::SIGSTOP);
+    let status = wait_child(&mut up, Duration::from_secs(120), || s.up_log());
+    assert!(!status.success(), "the killed encoder failed the run");
+    let state = s.state().unwrap();
+    let emg = service(&state, "encoder-emg");
+    assert_eq!((emg["state"].as_str(), emg["restarts"].as_u64()), (Some("failed"), Some(0)), "{emg}");
+    assert_eq!(service(&state, "ingest")["state"], "exited", "ingest had ended before the kill");
+    assert!(s.up_log().contains("not restarted: every service it reads from has ended"), "{}", s.up_log());
+    let mut ids = ingested(&s);
+    ids.sort_unstable();
+    assert_eq!(scored_ids(&scores(&s)), ids, "no clip is dropped by the pipeline");
+}
+
+#[test]
 fn a_live_swap_loses_no_clip() {
     let f = fixture();
     let s = Scratch::new();

@@ -369,11 +369,11 @@ impl Supervisor {
     }
 
     fn reap(&mut self) -> Result<(), SupervisorError> {
-        let mut died = false;
-        for slot in &mut self.slots {
+        // First every exit of this tick, so that the restart decisions below see them all.
+        let mut ended = Vec::new();
+        for (i, slot) in self.slots.iter_mut().enumerate() {
             let Some(inst) = &mut slot.current else { continue };
             let Ok(Some(status)) = inst.child.try_wait() else { continue };
-            died = true;
             let how = match &inst.hung {
                 Some(why) => format!("{why}; killed ({})", describe_exit(status)),
                 None => describe_exit(status),
@@ -383,38 +383,54 @@ impl Supervisor {
             slot.status.pid = None;
             slot.current = None;
             let _ = fs::remove_file(self.run.file(&format!("ready/{}", slot.status.instance)));
-            if slot.status.state == ServiceState::Stopped {
-                continue;
+            if slot.status.state != ServiceState::Stopped {
+                ended.push((i, !status.success()));
             }
-            let failed = !status.success();
+        }
+        for &(i, failed) in &ended {
+            let upstream_ended = !self.upstream_live(i);
+            let slot = &mut self.slots[i];
             let wants_restart = match slot.config.restart {
                 RestartPolicy::Never => false,
                 RestartPolicy::OnFailure => failed,
                 RestartPolicy::Always => true,
             };
-            if wants_restart && slot.status.restarts < slot.config.max_restarts {
+            if wants_restart && upstream_ended {
+                // Its streams have ended: a new process would wait for them for good.
+                tracing::warn!(service = %slot.config.name, "not restarted: every service it reads from has ended");
+            } else if wants_restart && slot.status.restarts < slot.config.max_restarts {
                 let backoff = Duration::from_millis(slot.config.backoff_ms)
                     .saturating_mul(1 << slot.status.restarts.min(16))
                     .min(MAX_BACKOFF);
                 slot.restart_at = Some(Instant::now() + backoff);
                 slot.status.state = ServiceState::Restarting;
-            } else {
-                if wants_restart {
-                    tracing::error!(service = %slot.config.name, restarts = slot.status.restarts, "gave up after the maximum number of restarts");
-                }
-                slot.status.state = if failed { ServiceState::Failed } else { ServiceState::Exited };
-                if failed {
-                    print_log_tail(
-                        &self.run.file(&format!("logs/{}.log", slot.status.instance)),
-                        &slot.config.name,
-                    );
-                }
+                continue;
+            } else if wants_restart {
+                tracing::error!(service = %slot.config.name, restarts = slot.status.restarts, "gave up after the maximum number of restarts");
+            }
+            slot.status.state = if failed { ServiceState::Failed } else { ServiceState::Exited };
+            if failed {
+                print_log_tail(
+                    &self.run.file(&format!("logs/{}.log", slot.status.instance)),
+                    &slot.config.name,
+                );
             }
         }
-        if died {
+        if !ended.is_empty() {
             self.cleanup_dead_nodes();
         }
         Ok(())
+    }
+
+    /// Whether slot `i` reads nothing, or some service publishing what it reads is running or
+    /// about to restart.
+    fn upstream_live(&self, i: usize) -> bool {
+        let inputs = &self.slots[i].config.inputs;
+        inputs.is_empty()
+            || self.slots.iter().any(|s| {
+                (s.current.is_some() || s.restart_at.is_some())
+                    && s.config.outputs.iter().any(|o| inputs.contains(o))
+            })
     }
 
     /// Removes the shared-memory resources of every dead node of this run.
