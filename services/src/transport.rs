@@ -213,7 +213,8 @@ impl<T: Element> TensorPublisher<T> {
     /// Opens the topic and a publisher sized for its worst case. A subscriber whose buffer stays
     /// full for `stall_timeout` is skipped for that sample (and logged, by its service's name),
     /// and then skipped at once at every send that finds it still full, until it has room
-    /// again: a hung or dead consumer stalls the pipeline once, not once a sample.
+    /// again: a hung or dead consumer stalls the pipeline once, not once a sample (and once
+    /// more at the end-of-stream marker, which every consumer is waited for).
     pub fn open(node: &Node<Ipc>, spec: &TopicSpec, stall_timeout: Duration) -> Result<Self, TransportError> {
         let topic = Topic::<T>::open(node, spec)?;
         let port_err = |role, e: &dyn std::fmt::Debug| TransportError::Port {
@@ -364,6 +365,11 @@ impl<T: Element> TensorPublisher<T> {
         debug_assert_eq!(header.num_elements(), sample.payload().len(), "header shape vs payload");
         header.sent_ns = now_ns();
         *sample.user_header_mut() = header;
+        if header.is_end_of_stream() {
+            // The marker that lets each consumer end is waited for again, lagging or not: one
+            // that has caught up but still has its buffer full would otherwise never end.
+            self.pressure.lock().expect("not poisoned").lagging.clear();
+        }
         let sent = sample.send();
         self.report_skips();
         sent.map_err(|e| self.io(format!("send failed: {e:?}")))?;
@@ -792,6 +798,13 @@ mod tests {
         assert!(publish(&mut p, 15..19) < STALL, "room for four");
         assert!(publish(&mut p, 19..20) >= STALL, "full again: waited for");
         assert_eq!(p.skips()["laggard"], 12);
+        // Lagging and full, it is still waited for with the end-of-stream marker.
+        assert!(publish(&mut p, 20..21) < STALL, "lagging: skipped at once");
+        let mut end = TensorHeader::new(u64::MAX, DType::U8, &[1]);
+        end.flags = shared_types::header::FLAG_END_OF_STREAM;
+        let t = Instant::now();
+        p.publish(end, &[0]).unwrap();
+        assert!(t.elapsed() >= STALL, "the end of the stream is waited for");
         assert_eq!(received(), [15, 16, 17, 18]);
     }
 }
