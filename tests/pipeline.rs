@@ -331,6 +331,36 @@ fn a_service_whose_streams_have_ended_is_not_restarted() {
 }
 
 #[test]
+fn an_encoder_thawed_after_the_stream_ended_is_asked_to_finish() {
+    let f = fixture();
+    let s = Scratch::new();
+    // Frozen through the end of the stream, it misses the end marker; thawed, it would wait for
+    // it for good (it publishes statistics again, so it is not hung).
+    let p = s.write(
+        "pipeline.toml",
+        &pipeline(f, "1.0", "never", "")
+            .replace("deadline_ms = 600", "deadline_ms = 600\nstall_timeout_ms = 1500"),
+    );
+    let mut up = s.up(&p, &["--clips", "10"]);
+    let state = s.wait_state(Duration::from_secs(120), |st| predicted_count(st) >= 2);
+    let emg = pid_of(&state, "encoder-emg").unwrap();
+    signal(emg, Signal::SIGSTOP);
+    s.wait_state(Duration::from_secs(120), |st| service(st, "ingest")["state"] == "exited");
+    signal(emg, Signal::SIGCONT);
+    let status = wait_child(&mut up, Duration::from_secs(120), || s.up_log());
+    assert!(status.success(), "{}", s.up_log());
+    assert!(
+        s.up_log().contains("every service it reads from has ended; asking it to finish"),
+        "{}",
+        s.up_log()
+    );
+    assert_eq!(service(&s.state().unwrap(), "encoder-emg")["state"], "exited");
+    let mut ids = ingested(&s);
+    ids.sort_unstable();
+    assert_eq!(scored_ids(&scores(&s)), ids, "no clip is dropped by the pipeline");
+}
+
+#[test]
 fn a_live_swap_loses_no_clip() {
     let f = fixture();
     let s = Scratch::new();

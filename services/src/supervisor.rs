@@ -132,6 +132,8 @@ struct Instance {
     alive: Liveness,
     /// Set when the watchdog killed it, with why.
     hung: Option<String>,
+    /// Since when every service it reads from has ended, and whether it was then asked to end.
+    orphaned: Option<(Instant, bool)>,
 }
 
 /// What the hang watchdog last saw of a process, and when it changed.
@@ -301,7 +303,7 @@ impl Supervisor {
         tracing::info!(service = %config.name, %instance, pid = child.id(), "started");
         let notifier = self.control_notifier(instance);
         let alive = Liveness { at: Instant::now(), cpu_ticks: None, stats_seen: 0 };
-        Ok(Instance { name: instance.to_string(), child, notifier, alive, hung: None })
+        Ok(Instance { name: instance.to_string(), child, notifier, alive, hung: None, orphaned: None })
     }
 
     fn control_notifier(&self, instance: &str) -> Option<Notifier<Ipc>> {
@@ -345,6 +347,7 @@ impl Supervisor {
             self.progress_swaps()?;
             self.drain_stats()?;
             self.watch_hangs();
+            self.end_orphans();
             let state = self.state(true);
             self.write_state(true)?;
             if self.options.live && self.last_live.elapsed() >= Duration::from_secs(1) {
@@ -673,6 +676,27 @@ impl Supervisor {
             }
         }
         Ok(())
+    }
+
+    /// A service every one of whose upstream services has ended can receive nothing more. It
+    /// ends by itself at their end-of-stream markers; one that missed its marker (skipped while
+    /// it was frozen) would wait for good, so after `[run].stop_timeout_ms` it is sent the stop
+    /// event, on which it serves what is queued and ends.
+    fn end_orphans(&mut self) {
+        let grace = Duration::from_millis(self.pipeline.run.stop_timeout_ms);
+        for i in 0..self.slots.len() {
+            if self.slots[i].current.is_none() || self.upstream_live(i) {
+                continue;
+            }
+            let slot = &mut self.slots[i];
+            let inst = slot.current.as_mut().expect("checked");
+            let (since, asked) = *inst.orphaned.get_or_insert((Instant::now(), false));
+            if !asked && since.elapsed() >= grace {
+                tracing::info!(service = %slot.config.name, "every service it reads from has ended; asking it to finish");
+                notify_stop(inst);
+                inst.orphaned = Some((since, true));
+            }
+        }
     }
 
     /// The hang watchdog: a service that has published no statistics and used no CPU time for
