@@ -146,13 +146,14 @@ inputs = ["fragile/u"]
     let report = s.run_json("sink-sink.json");
     assert_eq!(report["topics"]["relayed/u"]["received"], 250);
     assert_eq!(report["topics"]["relayed/u"]["intact"], 250);
-    // sink2 waits forever for an end of stream that cannot come: stop the run.
-    let sup = s.state().unwrap()["supervisor_pid"].as_i64().unwrap() as i32;
-    signal(sup, Signal::SIGINT);
-    wait_child(&mut up, Duration::from_secs(20), || s.up_log());
+    // sink2's end of stream cannot come: with nothing upstream left, it is asked to finish,
+    // and the run ends.
+    let status = wait_child(&mut up, Duration::from_secs(20), || s.up_log());
+    assert!(!status.success(), "a failed service makes `up` report failure");
     let state = s.state().unwrap();
     assert_eq!(service(&state, "fragile")["state"], "failed");
-    assert_eq!(service(&state, "sink2")["state"], "stopped");
+    assert_eq!(service(&state, "sink2")["state"], "exited");
+    assert!(s.up_log().contains("asking it to finish service=sink2"), "{}", s.up_log());
 }
 
 #[test]

@@ -425,14 +425,15 @@ impl Supervisor {
         Ok(())
     }
 
-    /// Whether slot `i` reads nothing, or some service publishing what it reads is running or
-    /// about to restart.
+    /// Whether slot `i` reads nothing, or some other service publishing what it reads (`*`
+    /// reads everything) is running or about to restart.
     fn upstream_live(&self, i: usize) -> bool {
-        let inputs = &self.slots[i].config.inputs;
-        inputs.is_empty()
-            || self.slots.iter().any(|s| {
-                (s.current.is_some() || s.restart_at.is_some())
-                    && s.config.outputs.iter().any(|o| inputs.contains(o))
+        let me = &self.slots[i].config;
+        me.inputs.is_empty()
+            || self.slots.iter().enumerate().any(|(j, s)| {
+                j != i
+                    && (s.current.is_some() || s.restart_at.is_some())
+                    && s.config.outputs.iter().any(|o| me.subscribes(o))
             })
     }
 
