@@ -2,7 +2,7 @@
 //! encoder killed mid-stream, a live swap, MCAP recording read by Python's `mcap`, and replay.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::process::{Child, Command};
 use std::sync::OnceLock;
 use std::time::Duration;
 
@@ -214,41 +214,50 @@ fn predicted_count(state: &Value) -> u64 {
         .unwrap_or(0)
 }
 
+/// Starts the fixture's pipeline for `clips` clips about 0.4 s apart (so that ingest still
+/// streams while a test plays with an encoder), a 1.5 s stall timeout, encoders restarted by
+/// `restart` and the watchdog at `hang_ms`; once `after` clips are predicted, freezes
+/// `encoder-emg` with SIGSTOP. Returns `mmsim up`, the frozen pid and the count at the freeze.
+fn freeze_emg(s: &Scratch, restart: &str, hang_ms: u64, clips: u64, after: u64) -> (Child, i32, u64) {
+    let text = pipeline(fixture(), "1.0", restart, "")
+        .replace("deadline_ms = 600", "deadline_ms = 600\nstall_timeout_ms = 1500")
+        .replace("hang_timeout_ms = 30000", &format!("hang_timeout_ms = {hang_ms}"));
+    let up = s.up(&s.write("pipeline.toml", &text), &["--clips", &clips.to_string()]);
+    let state = s.wait_state(Duration::from_secs(120), |st| predicted_count(st) >= after);
+    let pid = pid_of(&state, "encoder-emg").unwrap();
+    signal(pid, Signal::SIGSTOP);
+    (up, pid, predicted_count(&state))
+}
+
+/// The scores of every clip in clip order, asserting that every ingested clip has them.
+fn scored_in_order(s: &Scratch) -> Vec<Value> {
+    let sc = scores(s);
+    let mut ids = ingested(s);
+    ids.sort_unstable();
+    assert_eq!(scored_ids(&sc), ids, "no clip is dropped by the pipeline");
+    let mut clips = sc["clips"].as_array().unwrap().clone();
+    clips.sort_by_key(|c| c["clip_id"].as_u64());
+    clips
+}
+
+const ALL: &str = "hand_pose+hand_force+body_pose+emg";
+const NO_EMG: &str = "hand_pose+hand_force+body_pose";
+
 #[test]
 fn a_frozen_encoder_stalls_ingest_once_and_rejoins_when_it_thaws() {
-    let f = fixture();
     let s = Scratch::new();
     // A stopped process keeps its ports: ingest finds its buffer full and waits the stall
-    // timeout, once; fusion waits the deadline for its features, clip after clip. Clips about
-    // 0.4 s apart, so that ingest is still streaming when the encoder thaws.
-    let p = s.write(
-        "pipeline.toml",
-        &pipeline(f, "1.0", "never", "")
-            .replace("deadline_ms = 600", "deadline_ms = 600\nstall_timeout_ms = 1500"),
-    );
-    let mut up = s.up(&p, &["--clips", "30"]);
-    let state = s.wait_state(Duration::from_secs(120), |st| predicted_count(st) >= 4);
-    let emg = pid_of(&state, "encoder-emg").unwrap();
-    signal(emg, Signal::SIGSTOP);
-    let frozen_at = predicted_count(&state);
+    // timeout, once; fusion waits the deadline for its features, clip after clip.
+    let (mut up, emg, frozen_at) = freeze_emg(&s, "never", 30_000, 30, 4);
     s.wait_state(Duration::from_secs(120), |st| predicted_count(st) >= frozen_at + 8);
     signal(emg, Signal::SIGCONT);
     let status = wait_child(&mut up, Duration::from_secs(180), || s.up_log());
     assert!(status.success(), "{}", s.up_log());
-    let sc = scores(&s);
-    let mut ids = ingested(&s);
-    ids.sort_unstable();
-    assert_eq!(scored_ids(&sc), ids, "no clip is dropped by the pipeline");
-    let mut clips: Vec<&Value> = sc["clips"].as_array().unwrap().iter().collect();
-    clips.sort_by_key(|c| c["clip_id"].as_u64());
-    let all = "hand_pose+hand_force+body_pose+emg";
-    let without: Vec<&&Value> = clips.iter().filter(|c| c["modalities"] != all).collect();
+    let clips = scored_in_order(&s);
+    let without: Vec<&Value> = clips.iter().filter(|c| c["modalities"] != ALL).collect();
     assert!(without.len() >= 3, "clips while it was frozen are fused without EMG");
-    assert!(
-        without.iter().all(|c| c["modalities"] == "hand_pose+hand_force+body_pose"),
-        "only EMG is missing"
-    );
-    assert_eq!(clips.last().unwrap()["modalities"], all, "thawed, it rejoins; log:\n{}", s.up_log());
+    assert!(without.iter().all(|c| c["modalities"] == NO_EMG), "only EMG is missing");
+    assert_eq!(clips.last().unwrap()["modalities"], ALL, "thawed, it rejoins; log:\n{}", s.up_log());
     // Ingest skipped it for several clips but waited for it once.
     let state = s.state().unwrap();
     let skipped: u64 = state["stats"]["ingest"]["skipped"]
@@ -266,58 +275,26 @@ fn a_frozen_encoder_stalls_ingest_once_and_rejoins_when_it_thaws() {
 
 #[test]
 fn a_hung_encoder_is_killed_by_the_watchdog_and_restarted() {
-    let f = fixture();
     let s = Scratch::new();
-    // Frozen for good this time: no statistics, no CPU time. The watchdog kills it after 3 s,
-    // and `restart = "on-failure"` brings a new one.
-    let p = s.write(
-        "pipeline.toml",
-        &pipeline(f, "1.0", "on-failure", "")
-            .replace("deadline_ms = 600", "deadline_ms = 600\nstall_timeout_ms = 1500")
-            .replace("hang_timeout_ms = 30000", "hang_timeout_ms = 3000"),
-    );
-    let mut up = s.up(&p, &["--clips", "30"]);
-    let state = s.wait_state(Duration::from_secs(120), |st| predicted_count(st) >= 4);
-    signal(pid_of(&state, "encoder-emg").unwrap(), Signal::SIGSTOP);
+    // Frozen for good: no statistics, no CPU time. The watchdog kills it after 3 s, and
+    // `restart = "on-failure"` brings a new one.
+    let (mut up, _, _) = freeze_emg(&s, "on-failure", 3000, 30, 4);
     let status = wait_child(&mut up, Duration::from_secs(180), || s.up_log());
     assert!(status.success(), "the restarted encoder ended with the stream; log:\n{}", s.up_log());
-    let state = s.state().unwrap();
-    let emg = service(&state, "encoder-emg");
+    let emg = service(&s.state().unwrap(), "encoder-emg").clone();
     assert_eq!(emg["restarts"], 1, "{emg}");
-    let log = s.up_log();
-    assert!(log.contains("hung: stopped by a signal"), "{log}");
-    let sc = scores(&s);
-    let mut ids = ingested(&s);
-    ids.sort_unstable();
-    assert_eq!(scored_ids(&sc), ids, "no clip is dropped by the pipeline");
-    let mut clips: Vec<&Value> = sc["clips"].as_array().unwrap().iter().collect();
-    clips.sort_by_key(|c| c["clip_id"].as_u64());
-    assert!(
-        clips.iter().any(|c| c["modalities"] == "hand_pose+hand_force+body_pose"),
-        "fused without EMG while hung"
-    );
-    assert_eq!(
-        clips.last().unwrap()["modalities"],
-        "hand_pose+hand_force+body_pose+emg",
-        "the new encoder serves"
-    );
+    assert!(s.up_log().contains("hung: stopped by a signal"), "{}", s.up_log());
+    let clips = scored_in_order(&s);
+    assert!(clips.iter().any(|c| c["modalities"] == NO_EMG), "fused without EMG while hung");
+    assert_eq!(clips.last().unwrap()["modalities"], ALL, "the new encoder serves");
 }
 
 #[test]
 fn a_service_whose_streams_have_ended_is_not_restarted() {
-    let f = fixture();
     let s = Scratch::new();
     // Frozen until after ingest has sent its 12 clips (about 5 s): the watchdog kills it then,
     // and a new encoder would wait for a stream that has ended.
-    let p = s.write(
-        "pipeline.toml",
-        &pipeline(f, "1.0", "on-failure", "")
-            .replace("deadline_ms = 600", "deadline_ms = 600\nstall_timeout_ms = 1500")
-            .replace("hang_timeout_ms = 30000", "hang_timeout_ms = 8000"),
-    );
-    let mut up = s.up(&p, &["--clips", "12"]);
-    let state = s.wait_state(Duration::from_secs(120), |st| predicted_count(st) >= 2);
-    signal(pid_of(&state, "encoder-emg").unwrap(), Signal::SIGSTOP);
+    let (mut up, _, _) = freeze_emg(&s, "on-failure", 8000, 12, 2);
     let status = wait_child(&mut up, Duration::from_secs(120), || s.up_log());
     assert!(!status.success(), "the killed encoder failed the run");
     let state = s.state().unwrap();
@@ -325,26 +302,15 @@ fn a_service_whose_streams_have_ended_is_not_restarted() {
     assert_eq!((emg["state"].as_str(), emg["restarts"].as_u64()), (Some("failed"), Some(0)), "{emg}");
     assert_eq!(service(&state, "ingest")["state"], "exited", "ingest had ended before the kill");
     assert!(s.up_log().contains("not restarted: every service it reads from has ended"), "{}", s.up_log());
-    let mut ids = ingested(&s);
-    ids.sort_unstable();
-    assert_eq!(scored_ids(&scores(&s)), ids, "no clip is dropped by the pipeline");
+    scored_in_order(&s);
 }
 
 #[test]
 fn an_encoder_thawed_after_the_stream_ended_is_asked_to_finish() {
-    let f = fixture();
     let s = Scratch::new();
     // Frozen through the end of the stream, it misses the end marker; thawed, it would wait for
     // it for good (it publishes statistics again, so it is not hung).
-    let p = s.write(
-        "pipeline.toml",
-        &pipeline(f, "1.0", "never", "")
-            .replace("deadline_ms = 600", "deadline_ms = 600\nstall_timeout_ms = 1500"),
-    );
-    let mut up = s.up(&p, &["--clips", "10"]);
-    let state = s.wait_state(Duration::from_secs(120), |st| predicted_count(st) >= 2);
-    let emg = pid_of(&state, "encoder-emg").unwrap();
-    signal(emg, Signal::SIGSTOP);
+    let (mut up, emg, _) = freeze_emg(&s, "never", 30_000, 10, 2);
     s.wait_state(Duration::from_secs(120), |st| service(st, "ingest")["state"] == "exited");
     signal(emg, Signal::SIGCONT);
     let status = wait_child(&mut up, Duration::from_secs(120), || s.up_log());
@@ -355,9 +321,7 @@ fn an_encoder_thawed_after_the_stream_ended_is_asked_to_finish() {
         s.up_log()
     );
     assert_eq!(service(&s.state().unwrap(), "encoder-emg")["state"], "exited");
-    let mut ids = ingested(&s);
-    ids.sort_unstable();
-    assert_eq!(scored_ids(&scores(&s)), ids, "no clip is dropped by the pipeline");
+    scored_in_order(&s);
 }
 
 #[test]
