@@ -136,11 +136,11 @@ struct Instance {
     orphaned: Option<(Instant, bool)>,
 }
 
-/// What the hang watchdog last saw of a process, and when it changed.
+/// When the hang watchdog last saw a process publish statistics or use CPU time, and how much
+/// CPU time it had then.
 struct Liveness {
     at: Instant,
     cpu_ticks: Option<u64>,
-    stats_seen: u64,
 }
 
 /// A process's user plus system CPU time in clock ticks, and its state letter (`T` when
@@ -189,8 +189,6 @@ pub struct Supervisor {
     slots: Vec<Slot>,
     stats: TensorSubscriber<u8>,
     latest_stats: BTreeMap<String, ServiceStats>,
-    /// Statistics documents received, by instance (the hang watchdog's sign of life).
-    stats_received: BTreeMap<String, u64>,
     socket: UnixListener,
     swaps: Vec<PendingSwap>,
     cleanups: Vec<String>,
@@ -249,7 +247,6 @@ impl Supervisor {
             slots,
             stats,
             latest_stats: BTreeMap::new(),
-            stats_received: BTreeMap::new(),
             socket,
             swaps: Vec::new(),
             cleanups: Vec::new(),
@@ -302,7 +299,7 @@ impl Supervisor {
         })?;
         tracing::info!(service = %config.name, %instance, pid = child.id(), "started");
         let notifier = self.control_notifier(instance);
-        let alive = Liveness { at: Instant::now(), cpu_ticks: None, stats_seen: 0 };
+        let alive = Liveness { at: Instant::now(), cpu_ticks: None };
         Ok(Instance { name: instance.to_string(), child, notifier, alive, hung: None, orphaned: None })
     }
 
@@ -672,7 +669,12 @@ impl Supervisor {
         self.stats.drain_events()?;
         while let Some(r) = self.stats.receive()? {
             if let Ok(doc) = serde_json::from_slice::<ServiceStats>(r.payload()) {
-                *self.stats_received.entry(doc.instance.clone()).or_default() += 1;
+                // A sign of life for the hang watchdog.
+                if let Some(inst) =
+                    self.slots.iter_mut().filter_map(|s| s.current.as_mut()).find(|i| i.name == doc.instance)
+                {
+                    inst.alive.at = Instant::now();
+                }
                 self.latest_stats.insert(doc.instance.clone(), doc);
             }
         }
@@ -714,17 +716,16 @@ impl Supervisor {
             if inst.hung.is_some() {
                 continue;
             }
-            let seen = self.stats_received.get(&inst.name).copied().unwrap_or(0);
-            let now = cpu_and_state(inst.child.id());
-            let a = &mut inst.alive;
-            if seen != a.stats_seen || now.map(|(t, _)| t) != a.cpu_ticks {
-                *a = Liveness { at: Instant::now(), cpu_ticks: now.map(|(t, _)| t), stats_seen: seen };
+            let proc = cpu_and_state(inst.child.id());
+            let ticks = proc.map(|(t, _)| t);
+            if ticks != inst.alive.cpu_ticks {
+                inst.alive = Liveness { at: Instant::now(), cpu_ticks: ticks };
                 continue;
             }
-            if a.at.elapsed() < timeout {
+            if inst.alive.at.elapsed() < timeout {
                 continue;
             }
-            let why = match now {
+            let why = match proc {
                 Some((_, 'T' | 't')) => "hung: stopped by a signal".to_string(),
                 _ => format!("hung: no statistics and no CPU time for {timeout:?}"),
             };

@@ -201,10 +201,11 @@ impl Pressure {
 
     /// After a send: a lagging subscriber that had room for it is lagging no more. Returns
     /// the send's skips and the subscribers that caught up.
-    fn end_send(&mut self) -> (Vec<(u128, bool)>, Vec<u128>) {
+    fn end_send(&mut self) -> (Vec<(u128, bool)>, BTreeSet<u128>) {
         let full = std::mem::take(&mut self.full);
-        let caught_up: Vec<u128> = self.lagging.iter().copied().filter(|p| !full.contains(p)).collect();
-        self.lagging.retain(|p| full.contains(p));
+        let (lagging, caught_up) =
+            std::mem::take(&mut self.lagging).into_iter().partition(|p| full.contains(p));
+        self.lagging = lagging;
         (std::mem::take(&mut self.skipped), caught_up)
     }
 }
