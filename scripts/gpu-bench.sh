@@ -3,7 +3,8 @@
 # reference of the same UNet, same card, one call. Results go to $OUT (JSON lines and logs).
 #   usage: scripts/gpu-bench.sh STEP...   (steps below; each has its own time limit)
 #   env: BUNDLE= another build-gpu.sh archive, TAG= a prefix for its result names, LIMIT=,
-#        EXTRA= more `bench model` flags for paper-b1, profile-b1 and train, CONV= paper-b1's convolution,
+#        EXTRA= more `bench model` flags for paper-b1, profile-b1 and train, CONV= and COMPUTE=
+#        paper-b1's convolution and precision (f32, sampling's default; bf16 before 2026-12-19),
 #        MB= the training step's micro-batch,
 #        AUTOTUNE= (CubeCL's autotune level, for a cuda-autotune build)
 set -uo pipefail
@@ -80,8 +81,8 @@ for what in "$@"; do
       mkdir -p "$W/train-run" && cp -r /tmp/runs/paper/loss.csv /tmp/runs/paper/loss.png /tmp/runs/paper/samples "$W/train-run/"; pack ;;
     # Short variants for a call with little device time left.
     paper-quick) step burn-paper-quick 240 $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1,16 --clip-steps 20 --train-batch 0 --repeats 3 ;;
-    paper-b1) step burn-paper-b1 ${LIMIT:-400} $B bench model --preset paper --device cuda --json --conv ${CONV:-gemm} --compute bf16 --batch 1 --clip-steps 20 --train-batch 0 --repeats 3 ${EXTRA:-} ;;
-    profile-b1) step burn-paper-profile ${LIMIT:-200} env -C $P $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1 --clip-steps 0 --train-batch 0 --repeats 2 ${EXTRA:-} ;;
+    paper-b1) step burn-paper-b1 ${LIMIT:-400} $B bench model --preset paper --device cuda --json --conv ${CONV:-gemm} --compute ${COMPUTE:-f32} --batch 1 --clip-steps 20 --train-batch 0 --repeats 3 ${EXTRA:-} ;;
+    profile-b1) step burn-paper-profile ${LIMIT:-200} env -C $P $B bench model --preset paper --device cuda --json --conv gemm --compute ${COMPUTE:-f32} --batch 1 --clip-steps 0 --train-batch 0 --repeats 2 ${EXTRA:-} ;;
     profile-train) # per-kernel time of a batch-2 training step (the profile log holds the denoising step first)
       step burn-paper-profile-train ${LIMIT:-300} env -C $P $B bench model --preset paper --device cuda --json --batch 1 --clip-steps 0 --train-batch 2 --repeats 1 ${EXTRA:-} ;;
     torch-profile) step torch-paper-profile 60 python3 bench/unet_torch.py model/presets/paper.json --profile ;;

@@ -3,6 +3,7 @@
 
 mod util;
 
+mod bench;
 mod data;
 mod pipeline;
 mod runtime;

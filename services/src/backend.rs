@@ -146,13 +146,25 @@ pub fn dispatch_autodiff<W: OnAutodiff>(
     }
 }
 
-/// The kernels that pay on a device (measured: `docs/BENCHMARKS.md`).
+/// The kernels that pay for sampling on a device (measured: `docs/BENCHMARKS.md`). On the GPU
+/// the products take f32 operands (TF32 on the tensor cores): a batch-1 step and a 20-step clip
+/// were 7-27 % faster than with bf16 operands, whose casts cost more than they saved, and a
+/// batch-16 step no slower (H200, 2026-12-19).
 pub fn fast_settings(spec: DeviceSpec) -> Kernels {
     match spec {
         DeviceSpec::Cpu => Kernels { conv: ConvMode::Native, compute: Compute::F32, norm: NormMode::Matmul },
         DeviceSpec::Cuda(_) => {
-            Kernels { conv: ConvMode::Gemm, compute: Compute::Bf16, norm: NormMode::Reduce }
+            Kernels { conv: ConvMode::Gemm, compute: Compute::F32, norm: NormMode::Reduce }
         }
+    }
+}
+
+/// The kernels for training. On the GPU the products keep bf16 operands, which the backward
+/// pass stores at half the size of f32 ones; f32 training is not measured yet.
+pub fn training_settings(spec: DeviceSpec) -> Kernels {
+    match spec {
+        DeviceSpec::Cpu => fast_settings(spec),
+        DeviceSpec::Cuda(_) => Kernels { compute: Compute::Bf16, ..fast_settings(spec) },
     }
 }
 

@@ -258,7 +258,7 @@ fn train<B: AutodiffBackend>(job: TrainJob, devices: Vec<B::Device>) -> Result<V
     let data = ClipDataset::open(&job.data)?;
     // The kernels of the devices it runs on (`--devices` when given, else `--device`).
     let spec = job.devices.first().copied().unwrap_or(job.device);
-    let cfg = job.config.clone().with_kernels(crate::backend::fast_settings(spec));
+    let cfg = job.config.clone().with_kernels(crate::backend::training_settings(spec));
     check_compatible(&data, &cfg)?;
     let train_idx = data.indices(Some(Split::Train));
     if train_idx.is_empty() {

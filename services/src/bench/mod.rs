@@ -11,7 +11,7 @@ use std::time::Instant;
 use anyhow::{Result, anyhow};
 use burn::tensor::backend::Backend;
 
-use crate::backend::{DeviceSpec, dispatch, dispatch_autodiff, fast_settings};
+use crate::backend::{DeviceSpec, dispatch, dispatch_autodiff, fast_settings, training_settings};
 use crate::cli::{BenchModelArgs, BenchOpsArgs};
 use ::model::layers::Kernels;
 
@@ -56,21 +56,25 @@ fn time<B: Backend, T>(device: &B::Device, repeats: usize, mut f: impl FnMut() -
 pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
     let device: DeviceSpec = args.device.parse().map_err(|e: String| anyhow!(e))?;
     let gpu = device != DeviceSpec::Cpu;
-    let fast = fast_settings(device);
     fn parse<T: serde::de::DeserializeOwned>(s: &Option<String>, what: &str) -> Result<Option<T>> {
         s.as_ref()
             .map(|v| serde_json::from_str(&format!("\"{v}\"")).map_err(|_| anyhow!("{what}")))
             .transpose()
     }
-    let kernels = Kernels {
-        conv: parse(&args.conv, "`--conv` takes native, gemm or gemm-pixels")?.unwrap_or(fast.conv),
-        compute: parse(&args.compute, "`--compute` takes f32 or bf16")?.unwrap_or(fast.compute),
-        norm: parse(&args.norm, "`--norm` takes matmul or reduce")?.unwrap_or(fast.norm),
+    let conv = parse(&args.conv, "`--conv` takes native, gemm or gemm-pixels")?;
+    let compute = parse(&args.compute, "`--compute` takes f32 or bf16")?;
+    let norm = parse(&args.norm, "`--norm` takes matmul or reduce")?;
+    // A flag given applies to every row; the rest are each phase's defaults.
+    let pick = |d: Kernels| Kernels {
+        conv: conv.unwrap_or(d.conv),
+        compute: compute.unwrap_or(d.compute),
+        norm: norm.unwrap_or(d.norm),
     };
     let job = model::ModelBench {
         preset: args.preset,
         device,
-        kernels,
+        kernels: pick(fast_settings(device)),
+        train_kernels: pick(training_settings(device)),
         batches: if args.batch.is_empty() { if gpu { vec![1, 16] } else { vec![1, 4] } } else { args.batch },
         train_batch: args.train_batch.unwrap_or(if gpu { 18 } else { 4 }),
         clip_steps: args.clip_steps,

@@ -41,7 +41,9 @@ pub struct Row {
 pub struct ModelBench {
     pub preset: String,
     pub device: DeviceSpec,
+    /// The kernels of the sampling rows, and of the training step.
     pub kernels: Kernels,
+    pub train_kernels: Kernels,
     pub batches: Vec<usize>,
     pub train_batch: usize,
     pub clip_steps: Vec<usize>,
@@ -56,14 +58,14 @@ impl OnAutodiff for ModelBench {
     fn run<AB: AutodiffBackend>(self, device: AB::Device) -> Self::Output {
         type Inner<AB> = <AB as AutodiffBackend>::InnerBackend;
         let cfg = SimulatorConfig::preset(&self.preset)?.with_kernels(self.kernels);
-        let row = |what: &str, batch: usize, timing: Timing, flops: Option<u64>| Row {
+        let row = |what: &str, batch: usize, timing: Timing, flops: Option<u64>, kernels: Kernels| Row {
             preset: self.preset.clone(),
             device: self.device.to_string(),
             what: what.into(),
             batch,
             timing,
             tflops: flops.map(|f| f as f64 / (timing.ms / 1e3) / 1e12),
-            kernels: self.kernels,
+            kernels,
         };
         let mut rows = Vec::new();
         let sim: Simulator<Inner<AB>> = cfg.init(&device);
@@ -78,7 +80,7 @@ impl OnAutodiff for ModelBench {
             let timing = time::<Inner<AB>, _>(&device, self.repeats, || {
                 let _ = sim.denoise(noisy.clone(), context.clone(), &vec![500; b], tokens.clone());
             });
-            rows.push(row("denoise", b, timing, Some(cfg.unet.flops(b))));
+            rows.push(row("denoise", b, timing, Some(cfg.unet.flops(b)), self.kernels));
             tracing::info!(batch = b, ms = timing.ms, host_ms = timing.host_ms, "denoising step");
         }
         // One clip, end to end through the model (encoders, fusion, sampling), batch 1.
@@ -88,12 +90,18 @@ impl OnAutodiff for ModelBench {
             let timing = time::<Inner<AB>, _>(&device, self.repeats.min(5), || {
                 let _ = sim.predict(&batch, &schedule, sampler, &mut Noise::new(3));
             });
-            rows.push(row(&format!("clip@{steps}"), 1, timing, Some(cfg.unet.flops(1) * steps as u64)));
+            rows.push(row(
+                &format!("clip@{steps}"),
+                1,
+                timing,
+                Some(cfg.unet.flops(1) * steps as u64),
+                self.kernels,
+            ));
             tracing::info!(steps, ms = timing.ms, host_ms = timing.host_ms, "clip");
         }
         drop(sim);
         if self.train_batch > 0 {
-            let model: Simulator<AB> = cfg.init(&device);
+            let model: Simulator<AB> = cfg.clone().with_kernels(self.train_kernels).init(&device);
             let optim = OptimConfig { micro_batch: self.micro_batch, ..OptimConfig::default() };
             let mut trainer = Trainer::<AB>::new(model, optim, 0);
             let batch = Batch::<AB>::random(&cfg, self.train_batch, &device);
@@ -105,7 +113,13 @@ impl OnAutodiff for ModelBench {
                 Some(m) if m < self.train_batch => format!("train step, micro-batches of {m}"),
                 _ => "train step".into(),
             };
-            rows.push(row(&what, self.train_batch, timing, Some(3 * cfg.unet.flops(self.train_batch))));
+            rows.push(row(
+                &what,
+                self.train_batch,
+                timing,
+                Some(3 * cfg.unet.flops(self.train_batch)),
+                self.train_kernels,
+            ));
             tracing::info!(
                 batch = self.train_batch,
                 ms = timing.ms,

@@ -1,0 +1,27 @@
+//! `mmsim bench`: what its rows say they measured.
+
+use serde_json::Value;
+
+use crate::util::Scratch;
+
+/// The compute precision of each row of a tiny `bench model` run on the CPU.
+fn computes(extra: &[&str]) -> Vec<(String, String)> {
+    let s = Scratch::new();
+    let mut args = vec!["bench", "model", "--preset", "tiny", "--device", "cpu", "--json"];
+    args.extend(["--batch", "1", "--clip-steps", "1", "--train-batch", "1", "--repeats", "1"]);
+    args.extend_from_slice(extra);
+    let out = s.cmd(&args).output().unwrap();
+    assert!(out.status.success(), "bench failed: {}", String::from_utf8_lossy(&out.stderr));
+    let rows: Vec<Value> = serde_json::from_slice(&out.stdout).expect("a JSON array of rows");
+    rows.iter().map(|r| (r["what"].as_str().unwrap().into(), r["compute"].as_str().unwrap().into())).collect()
+}
+
+#[test]
+fn a_compute_flag_applies_to_the_sampling_rows_and_the_training_step() {
+    let rows = computes(&["--compute", "bf16"]);
+    let what: Vec<&str> = rows.iter().map(|(w, _)| w.as_str()).collect();
+    assert_eq!(what, ["denoise", "clip@1", "train step"]);
+    assert!(rows.iter().all(|(_, c)| c == "bf16"), "{rows:?}");
+    // Without it each phase takes the device's default: f32 for both on the CPU.
+    assert!(computes(&[]).iter().all(|(_, c)| c == "f32"));
+}
