@@ -52,6 +52,35 @@ def main():
         time_it("attention", f"[{bn},{heads},{length},{dh}]", f"torch sdpa {name}", flops,
                 lambda: F.scaled_dot_product_attention(q, q, q))
 
+    # Forward and backward at the `paper` model's batch-2 training shapes (mmsim's
+    # `BackwardBench`): f32 tensors, the convolutions and attention under bf16 autocast.
+    def forward_backward(op, shape, variant, work, x, f):
+        def step():
+            x.grad = None
+            with torch.autocast("cuda", dtype=torch.bfloat16):
+                y = f(x)
+            y.float().sum().backward()
+        time_it(op, shape, f"forward+backward {variant}", work, step)
+
+    bn = 24
+    for ch, px in [(128, 64), (256, 32)]:
+        x = torch.randn(bn, ch, px, px, device=dev, requires_grad=True)
+        w = torch.randn(ch, ch, 3, 3, device=dev, requires_grad=True)
+        gn = torch.nn.GroupNorm(32, ch).to(dev)
+        shape = f"[{bn},{ch},{px},{px}]"
+        flops = 3 * 2 * bn * px * px * ch * ch * 9
+        nbytes = 2 * x.numel() * 4
+        forward_backward("conv3x3", shape, "torch Bf16", flops, x, lambda x: F.conv2d(x, w, padding=1))
+        forward_backward("group norm", shape, "torch f32 (TB/s)", nbytes, x, gn)
+        forward_backward("silu", shape, "torch f32 (TB/s)", nbytes, x, F.silu)
+        forward_backward("norm, silu, conv", shape, "torch Bf16", flops, x,
+                         lambda x: F.conv2d(F.silu(gn(x)), w, padding=1))
+    q = torch.randn(bn, length, heads * dh, device=dev, requires_grad=True)
+    split = lambda t: t.view(bn, length, heads, dh).transpose(1, 2)
+    forward_backward("attention", f"[{bn},{heads},{length},{dh}]", "torch sdpa Bf16",
+                     3 * 4 * bn * heads * length * length * dh, q,
+                     lambda q: F.scaled_dot_product_attention(split(q), split(q), split(q)))
+
 
 if __name__ == "__main__":
     torch.backends.cuda.matmul.allow_tf32 = False

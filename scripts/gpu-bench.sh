@@ -64,8 +64,8 @@ step() { # name, seconds, command... (TAG= prefixes the names, to run two bundle
 }
 for what in "$@"; do
   case $what in
-    ops) step burn-ops 120 $B bench ops --device cuda --json --repeats 10
-      step torch-ops 60 python3 bench/ops_torch.py --repeats 10 ;;
+    ops) step burn-ops 300 $B bench ops --device cuda --json --repeats 10
+      step torch-ops 90 python3 bench/ops_torch.py --repeats 10 ;;
     tests) step model-tests 300 $G/model-tests --test-threads 1 on_cuda ;;
     tiny) step burn-tiny 90 $B bench model --preset tiny --device cuda --json --repeats 5 ;;
     paper) step burn-paper-gemm-bf16 240 $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1,16 --train-batch 0 --repeats 5 ;;

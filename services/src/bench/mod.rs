@@ -11,7 +11,9 @@ use std::time::Instant;
 use anyhow::{Result, anyhow};
 use burn::tensor::backend::Backend;
 
-use crate::backend::{DeviceSpec, dispatch, dispatch_autodiff, fast_settings, training_settings};
+use crate::backend::{
+    Checkpointing, DeviceSpec, dispatch, dispatch_autodiff, fast_settings, training_settings,
+};
 use crate::cli::{BenchModelArgs, BenchOpsArgs};
 use ::model::layers::Kernels;
 
@@ -110,7 +112,9 @@ pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
 
 pub fn run_ops(args: BenchOpsArgs) -> Result<ExitCode> {
     let device: DeviceSpec = args.device.parse().map_err(|e: String| anyhow!(e))?;
-    let rows = dispatch(device, ops::OpsBench { repeats: args.repeats.max(1) })?;
+    let repeats = args.repeats.max(1);
+    let mut rows = dispatch(device, ops::OpsBench { repeats })?;
+    rows.extend(dispatch_autodiff(device, Checkpointing::None, ops::BackwardBench { repeats })?);
     if args.json {
         println!("{}", serde_json::to_string_pretty(&rows)?);
     } else {

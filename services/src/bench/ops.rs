@@ -1,14 +1,16 @@
 //! `mmsim bench ops`: the UNet's heavy operations one at a time, at the shapes of the issue's
-//! reference table (`bench/ops_torch.py` times the same ones in PyTorch), so that a slow model
-//! step can be traced to the op that makes it slow.
+//! reference table, and its layers forward and backward at the shapes of a training step
+//! (`bench/ops_torch.py` times the same ones in PyTorch), so that a slow model step can be
+//! traced to the op that makes it slow.
 
 use burn::prelude::*;
 use burn::tensor::Distribution;
+use burn::tensor::backend::AutodiffBackend;
 use model::layers::{Compute, Conv2d, ConvMode, GroupNorm, NormMode, attention};
 use serde::{Deserialize, Serialize};
 
 use super::time;
-use crate::backend::OnBackend;
+use crate::backend::{OnAutodiff, OnBackend};
 
 /// One measurement.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -108,6 +110,72 @@ impl OnBackend for OpsBench {
             .ms;
             push("attention", shape, format!("naive {c:?}"), flops, ms);
         }
+        rows
+    }
+}
+
+/// The same layers' training cost, forward and backward through burn's autodiff, at the shapes
+/// of the `paper` model's batch-2 training step (2 clips of 12 frames). In CubeCL's profile most
+/// of that step's time went to a hundred slow fused element-wise kernels (`docs/BENCHMARKS.md`,
+/// 2026-12-19): these rows say which layer's backward they belong to.
+pub struct BackwardBench {
+    pub repeats: usize,
+}
+
+/// Median milliseconds of `f(x)` summed, differentiated, and `x`'s gradient read out.
+fn forward_backward<B: AutodiffBackend, const D: usize>(
+    device: &B::Device,
+    repeats: usize,
+    x: &Tensor<B, D>,
+    f: impl Fn(Tensor<B, D>) -> Tensor<B, D>,
+) -> f64 {
+    time::<B, _>(device, repeats, || {
+        let x = x.clone().require_grad();
+        let grads = f(x.clone()).sum().backward();
+        x.grad(&grads)
+    })
+    .ms
+}
+
+impl OnAutodiff for BackwardBench {
+    type Output = Vec<Row>;
+
+    fn run<B: AutodiffBackend>(self, device: B::Device) -> Vec<Row> {
+        let r = self.repeats;
+        let mut rows = Vec::new();
+        let mut push = |op: &str, shape: String, variant: &str, work: f64, ms: f64| {
+            tracing::info!(op, shape, variant, ms, "measured forward and backward");
+            let variant = format!("forward+backward {variant}");
+            rows.push(Row { op: op.into(), shape, variant, ms, tflops: work / (ms / 1e3) / 1e12 });
+        };
+        let bn = 24;
+        for (ch, px) in [(128, 64), (256, 32)] {
+            let x = Tensor::<B, 4>::random([bn, ch, px, px], Distribution::Normal(0.0, 1.0), &device);
+            let shape = format!("[{bn},{ch},{px},{px}]");
+            // Three products a convolution (forward, input and weight gradients).
+            let flops = 3.0 * 2.0 * (bn * px * px) as f64 * (ch * ch * 9) as f64;
+            // The element-wise rows in TB/s of the forward's f32 traffic (one read, one write).
+            let bytes = 2.0 * (bn * ch * px * px * 4) as f64;
+            let conv = Conv2d::new(ch, ch, 3, 1, &device).with_mode(ConvMode::Gemm, Compute::Bf16);
+            let norm = GroupNorm::new(32, ch, &device).with_mode(NormMode::Reduce);
+            let ms = forward_backward(&device, r, &x, |x| conv.forward(x));
+            push("conv3x3", shape.clone(), "Gemm Bf16", flops, ms);
+            let ms = forward_backward(&device, r, &x, |x| norm.forward(x));
+            push("group norm", shape.clone(), "Reduce f32 (TB/s)", bytes, ms);
+            let ms = forward_backward(&device, r, &x, burn::tensor::activation::silu);
+            push("silu", shape.clone(), "f32 (TB/s)", bytes, ms);
+            let ms = forward_backward(&device, r, &x, |x| {
+                conv.forward(burn::tensor::activation::silu(norm.forward(x)))
+            });
+            push("norm, silu, conv", shape, "Gemm Bf16", flops, ms);
+        }
+        // Spatial self-attention at 32 px: 4 heads of 64 over 1024 tokens.
+        let (heads, len, dh) = (4, 1024, 64);
+        let q = Tensor::<B, 3>::random([bn, len, heads * dh], Distribution::Normal(0.0, 1.0), &device);
+        let flops = 3.0 * 4.0 * (bn * heads) as f64 * (len * len * dh) as f64;
+        let ms =
+            forward_backward(&device, r, &q, |q| attention(q.clone(), q.clone(), q, heads, Compute::Bf16));
+        push("attention", format!("[{bn},{heads},{len},{dh}]"), "burn Bf16", flops, ms);
         rows
     }
 }
