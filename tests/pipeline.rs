@@ -105,6 +105,13 @@ fn tiny_train_config(f: &Fixture, steps: usize, extra: &str) -> String {
     )
 }
 
+/// `mmsim train` of `config` on the fixture's clips into `out`.
+fn train_cmd(s: &Scratch, f: &Fixture, config: &Path, out: &Path) -> Command {
+    let mut c = s.cmd(&["train", "--config", config.to_str().unwrap(), "--data", f.data.to_str().unwrap()]);
+    c.arg("--out").arg(out);
+    c
+}
+
 #[test]
 fn a_killed_training_run_resumes_from_its_last_checkpoint() {
     let f = fixture();
@@ -115,14 +122,12 @@ fn a_killed_training_run_resumes_from_its_last_checkpoint() {
     };
     let log = s.path("train.log");
     let train = |steps: usize, resume: bool| {
-        let cfg = config(steps);
-        let mut args = vec!["train", "--config", cfg.to_str().unwrap(), "--data", f.data.to_str().unwrap()];
-        args.extend(["--out", out.to_str().unwrap()]);
+        let mut cmd = train_cmd(&s, f, &config(steps), &out);
         if resume {
-            args.push("--resume");
+            cmd.arg("--resume");
         }
         let err = std::fs::OpenOptions::new().create(true).append(true).open(&log).unwrap();
-        s.cmd(&args).stdout(std::process::Stdio::null()).stderr(err).spawn().unwrap()
+        cmd.stdout(std::process::Stdio::null()).stderr(err).spawn().unwrap()
     };
     // Killed a step after a checkpoint, so the log holds a row the resumed run does again.
     let mut first = train(1000, false);
@@ -166,12 +171,7 @@ fn a_run_killed_before_its_first_checkpoint_starts_afresh_with_one_loss_log() {
     let out = s.path("run");
     let train = |steps: usize| {
         let cfg = s.write("train.toml", &tiny_train_config(f, steps, "validate_every = 1000\n"));
-        let args = ["train", "--config", cfg.to_str().unwrap(), "--data", f.data.to_str().unwrap()];
-        s.cmd(&args)
-            .args(["--out", out.to_str().unwrap()])
-            .stderr(std::process::Stdio::null())
-            .spawn()
-            .unwrap()
+        train_cmd(&s, f, &cfg, &out).stderr(std::process::Stdio::null()).spawn().unwrap()
     };
     let mut first = train(1000);
     let start = Instant::now();
@@ -195,23 +195,19 @@ fn a_training_run_is_reproducible_from_its_seed_and_never_overwritten() {
     let f = fixture();
     let s = Scratch::new();
     let cfg = s.write("train.toml", &tiny_train_config(f, 3, "seed = 7\n"));
-    let train = |out: &str| {
-        let args =
-            ["train", "--config", cfg.to_str().unwrap(), "--data", f.data.to_str().unwrap(), "--out", out];
-        s.cmd(&args).output().unwrap()
-    };
+    let train = |out: &str| train_cmd(&s, f, &cfg, &s.path(out)).output().unwrap();
     // The losses without the wall-clock column.
     let losses = |out: &str| -> Vec<String> {
         let csv = std::fs::read_to_string(s.path(out).join("loss.csv")).unwrap();
         csv.lines().map(|l| l.rsplit_once(',').unwrap().0.to_string()).collect()
     };
     for out in ["a", "b"] {
-        let o = train(s.path(out).to_str().unwrap());
+        let o = train(out);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     }
     assert_eq!(losses("a"), losses("b"), "same seed, same initial weights, dropout, noise and clips");
     // A finished run is not overwritten by a new one without `--resume`.
-    let o = train(s.path("a").to_str().unwrap());
+    let o = train("a");
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("pass `--resume`"), "{err}");
     assert_eq!(losses("a"), losses("b"));

@@ -24,6 +24,14 @@ pub struct Row {
     pub tflops: f64,
 }
 
+impl Row {
+    /// A measurement of `work` (FLOPs, or bytes for the TB/s rows) in `ms`, logged as it is made.
+    fn new(op: &str, shape: String, variant: String, work: f64, ms: f64) -> Self {
+        tracing::info!(op, shape, variant, ms, "measured");
+        Self { op: op.into(), shape, variant, ms, tflops: work / (ms / 1e3) / 1e12 }
+    }
+}
+
 pub struct OpsBench {
     pub repeats: usize,
 }
@@ -35,8 +43,7 @@ impl OnBackend for OpsBench {
         let r = self.repeats;
         let mut rows = Vec::new();
         let mut push = |op: &str, shape: String, variant: String, flops: f64, ms: f64| {
-            tracing::info!(op, variant, ms, "measured");
-            rows.push(Row { op: op.into(), shape, variant, ms, tflops: flops / (ms / 1e3) / 1e12 });
+            rows.push(Row::new(op, shape, variant, flops, ms))
         };
         let computes = [Compute::F32, Compute::Bf16];
 
@@ -144,9 +151,7 @@ impl OnAutodiff for BackwardBench {
         let r = self.repeats;
         let mut rows = Vec::new();
         let mut push = |op: &str, shape: String, variant: &str, work: f64, ms: f64| {
-            tracing::info!(op, shape, variant, ms, "measured forward and backward");
-            let variant = format!("forward+backward {variant}");
-            rows.push(Row { op: op.into(), shape, variant, ms, tflops: work / (ms / 1e3) / 1e12 });
+            rows.push(Row::new(op, shape, format!("forward+backward {variant}"), work, ms))
         };
         let bn = 24;
         for (ch, px) in [(128, 64), (256, 32)] {
