@@ -324,7 +324,9 @@ impl<B: AutodiffBackend> Trainer<B> {
 }
 
 /// The gradients of `loss`'s mean over `batch`, taken `micro` clips at a time (each part's
-/// mean weighted by its share of the batch), and the weighted losses.
+/// mean weighted by its share of the batch), and the weighted losses. The losses stay on the
+/// device until the last part is done: reading them per part would make the host wait for
+/// each part's kernels before it queues the next part's.
 pub fn accumulate_gradients<B: AutodiffBackend>(
     model: &Simulator<B>,
     batch: &Batch<B>,
@@ -334,20 +336,24 @@ pub fn accumulate_gradients<B: AutodiffBackend>(
     let n = batch.len();
     let micro = micro.clamp(1, n);
     let mut sum = GradientsAccumulator::<Simulator<B>>::new();
-    let mut losses = StepLosses::default();
+    let mut values: Option<Tensor<B::InnerBackend, 1>> = None;
     for start in (0..n).step_by(micro) {
         let part = batch.slice(start..(start + micro).min(n));
         let share = part.len() as f32 / n as f32;
         let l = loss(&part);
         let total = if share < 1.0 { l.total.clone().mul_scalar(share) } else { l.total.clone() };
         sum.accumulate(model, GradientsParams::from_grads(total.backward(), model));
-        let v = |t: Tensor<B, 1>| share * t.into_scalar().elem::<f32>();
-        losses.total += v(l.total);
-        losses.vdm += v(l.vdm);
-        losses.ssl += v(l.ssl);
-        losses.norm += v(l.norm);
-        losses.align += v(l.align);
+        let part_values =
+            Tensor::cat([l.total, l.vdm, l.ssl, l.norm, l.align].map(|t| t.inner()).to_vec(), 0)
+                .mul_scalar(share);
+        values = Some(match values.take() {
+            Some(acc) => acc + part_values,
+            None => part_values,
+        });
     }
+    let v =
+        values.expect("a batch has at least one clip").into_data().convert::<f32>().to_vec::<f32>().unwrap();
+    let losses = StepLosses { total: v[0], vdm: v[1], ssl: v[2], norm: v[3], align: v[4], grad_norm: 0.0 };
     (sum.grads(), losses)
 }
 
@@ -409,13 +415,13 @@ pub(crate) mod tests {
         let a = batch::<AB>(&cfg, 2, &device);
         let whole = Batch::cat(&[a.clone(), a]);
         let ts = [100, 700, 300, 900];
-        let single = GradientsParams::from_grads(
-            model.loss_at(&whole, &schedule, &mut Noise::new(5), &ts).total.backward(),
-            &model,
-        );
+        let whole_losses = model.loss_at(&whole, &schedule, &mut Noise::new(5), &ts);
+        let want = [&whole_losses.total, &whole_losses.vdm, &whole_losses.ssl, &whole_losses.norm]
+            .map(|t| t.clone().into_scalar().elem::<f32>());
+        let single = GradientsParams::from_grads(whole_losses.total.backward(), &model);
         let mut noise = Noise::new(5);
         let mut part = 0;
-        let (micro, _) = accumulate_gradients(&model, &whole, 2, |clips| {
+        let (micro, losses) = accumulate_gradients(&model, &whole, 2, |clips| {
             part += 1;
             model.loss_at(clips, &schedule, &mut noise, &ts[2 * part - 2..2 * part])
         });
@@ -423,6 +429,10 @@ pub(crate) mod tests {
         let (rel, count) = relative_difference(&model, &single, &micro);
         assert!(count > 50, "only {count} gradients compared");
         assert!(rel < 1e-4, "the accumulated gradient is {rel} off the whole batch's");
+        let got = [losses.total, losses.vdm, losses.ssl, losses.norm];
+        for (name, (g, w)) in ["total", "vdm", "ssl", "norm"].iter().zip(got.iter().zip(want)) {
+            assert!((g - w).abs() <= 1e-5 * w.abs().max(1.0), "{name}: micro-batches {g}, whole batch {w}");
+        }
         // One micro-batch alone is not the whole: the comparison can fail.
         let (first, _) = accumulate_gradients(&model, &whole.slice(0..2), 2, |clips| {
             model.loss_at(clips, &schedule, &mut Noise::new(5), &ts[0..2])
