@@ -5,7 +5,7 @@
 #   env: BUNDLE= another build-gpu.sh archive, TAG= a prefix for its result names, LIMIT=,
 #        EXTRA= more `bench model` flags for paper-b1, profile-b1 and train, CONV= and COMPUTE=
 #        paper-b1's convolution and precision (f32, sampling's default; bf16 before 2026-12-19),
-#        MB= the training step's micro-batch,
+#        MB= and TB= the training step's micro-batch and batch (2 and 18),
 #        AUTOTUNE= (CubeCL's autotune level, for a cuda-autotune build)
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -71,7 +71,7 @@ for what in "$@"; do
     paper) step burn-paper-gemm-bf16 240 $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1,16 --train-batch 0 --repeats 5 ;;
     train) # the paper's batch of 18, two clips at a time: at about 15 GB of autodiff state a clip,
       # batch 8 already exceeded an H100's 80 GB (docs/BENCHMARKS.md, 2026-12-14)
-      step burn-paper-train 300 $B bench model --preset paper --device cuda --json --batch 1 --clip-steps 0 --train-batch 18 --micro-batch ${MB:-2} --repeats 3 ${EXTRA:-} ;;
+      step burn-paper-train 300 $B bench model --preset paper --device cuda --json --batch 1 --clip-steps 0 --train-batch ${TB:-18} --micro-batch ${MB:-2} --repeats 3 ${EXTRA:-} ;;
     train-mem) # training memory and speed against batch, with and without balanced checkpointing
       for ck in ${CKPT:-none balanced}; do for b in ${BATCHES:-2 4 8}; do
         step burn-train-$ck-b$b 200 $B bench model --preset paper --device cuda --json --batch 1 --clip-steps 0 --train-batch $b --repeats 3 --checkpointing $ck

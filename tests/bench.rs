@@ -4,8 +4,8 @@ use serde_json::Value;
 
 use crate::util::Scratch;
 
-/// The compute precision of each row of a tiny `bench model` run on the CPU.
-fn computes(extra: &[&str]) -> Vec<(String, String)> {
+/// Each row's `what` and its value of `key`, from a tiny `bench model` run on the CPU.
+fn column(extra: &[&str], key: &str) -> Vec<(String, String)> {
     let s = Scratch::new();
     let mut args = vec!["bench", "model", "--preset", "tiny", "--device", "cpu", "--json"];
     args.extend(["--batch", "1", "--clip-steps", "1", "--train-batch", "1", "--repeats", "1"]);
@@ -13,15 +13,23 @@ fn computes(extra: &[&str]) -> Vec<(String, String)> {
     let out = s.cmd(&args).output().unwrap();
     assert!(out.status.success(), "bench failed: {}", String::from_utf8_lossy(&out.stderr));
     let rows: Vec<Value> = serde_json::from_slice(&out.stdout).expect("a JSON array of rows");
-    rows.iter().map(|r| (r["what"].as_str().unwrap().into(), r["compute"].as_str().unwrap().into())).collect()
+    rows.iter().map(|r| (r["what"].as_str().unwrap().into(), r[key].as_str().unwrap().into())).collect()
 }
 
 #[test]
 fn a_compute_flag_applies_to_the_sampling_rows_and_the_training_step() {
-    let rows = computes(&["--compute", "bf16"]);
+    let rows = column(&["--compute", "bf16"], "compute");
     let what: Vec<&str> = rows.iter().map(|(w, _)| w.as_str()).collect();
     assert_eq!(what, ["denoise", "clip@1", "train step"]);
     assert!(rows.iter().all(|(_, c)| c == "bf16"), "{rows:?}");
     // Without it each phase takes the device's default: f32 for both on the CPU.
-    assert!(computes(&[]).iter().all(|(_, c)| c == "f32"));
+    assert!(column(&[], "compute").iter().all(|(_, c)| c == "f32"));
+}
+
+#[test]
+fn an_attention_flag_applies_to_every_row() {
+    let rows = column(&["--attention", "naive"], "attention");
+    assert_eq!(rows.len(), 3, "{rows:?}");
+    assert!(rows.iter().all(|(_, a)| a == "naive"), "{rows:?}");
+    assert!(column(&[], "attention").iter().all(|(_, a)| a == "module"));
 }

@@ -69,6 +69,20 @@ pub enum NormMode {
     Reduce,
 }
 
+/// How attention is computed; both give the same result.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum AttentionMode {
+    /// burn's `module::attention` (its fused kernel, where the backend has one for the shapes):
+    /// twice as fast as [`AttentionMode::Naive`] on the CPU backend.
+    #[default]
+    Module,
+    /// `softmax(Q Kᵀ / √d) V` as two products and a softmax: a quarter faster than
+    /// `module::attention` on an H200 in bf16, where burn 0.21 takes no flash path for the
+    /// UNet's shapes (`bench ops`, docs/BENCHMARKS.md).
+    Naive,
+}
+
 /// The implementation of each heavy operation. What pays differs between the CPU and GPU
 /// backends (measured in `docs/BENCHMARKS.md`); the parameters are the same for all of them.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -77,6 +91,7 @@ pub struct Kernels {
     pub conv: ConvMode,
     pub compute: Compute,
     pub norm: NormMode,
+    pub attention: AttentionMode,
 }
 
 /// Parameters of a [`Dense`] layer.
@@ -443,19 +458,27 @@ pub fn attention<B: Backend>(
     v: Tensor<B, 3>,
     heads: usize,
     compute: Compute,
+    mode: AttentionMode,
 ) -> Tensor<B, 3> {
     let [n, lq, c] = q.dims();
     let lk = k.dims()[1];
     let dh = c / heads;
     let split = |x: Tensor<B, 3>, l: usize| compute.cast(x.reshape([n, l, heads, dh]).swap_dims(1, 2));
-    let out = burn::tensor::module::attention(
-        split(q, lq),
-        split(k, lk),
-        split(v, lk),
-        None,
-        None,
-        burn::tensor::ops::AttentionModuleOptions::default(),
-    );
+    let (q, k, v) = (split(q, lq), split(k, lk), split(v, lk));
+    let out = match mode {
+        AttentionMode::Module => burn::tensor::module::attention(
+            q,
+            k,
+            v,
+            None,
+            None,
+            burn::tensor::ops::AttentionModuleOptions::default(),
+        ),
+        AttentionMode::Naive => {
+            let scores = q.matmul(k.transpose()).mul_scalar(1.0 / (dh as f64).sqrt());
+            burn::tensor::activation::softmax(scores, 3).matmul(v)
+        }
+    };
     compute.output(out).swap_dims(1, 2).reshape([n, lq, c])
 }
 
@@ -522,12 +545,32 @@ mod tests {
             assert!(rel > 1e-5 && rel < 2e-2, "temporal {mode:?}: relative error {rel}");
         }
         let q = Tensor::<B, 3>::random([2, 10, 16], Distribution::Normal(0.0, 1.0), device);
-        let a32 = attention(q.clone(), q.clone(), q.clone(), 2, Compute::F32);
-        let a16 = attention(q.clone(), q.clone(), q, 2, Compute::Bf16);
-        assert_eq!(a16.dtype(), DType::F32);
-        let rel =
-            ((a16 - a32.clone()).square().sum() / a32.square().sum()).sqrt().into_scalar().elem::<f32>();
-        assert!(rel > 1e-5 && rel < 2e-2, "attention: relative error {rel}");
+        for mode in [AttentionMode::Module, AttentionMode::Naive] {
+            let a32 = attention(q.clone(), q.clone(), q.clone(), 2, Compute::F32, mode);
+            let a16 = attention(q.clone(), q.clone(), q.clone(), 2, Compute::Bf16, mode);
+            assert_eq!(a16.dtype(), DType::F32);
+            let rel =
+                ((a16 - a32.clone()).square().sum() / a32.square().sum()).sqrt().into_scalar().elem::<f32>();
+            assert!(rel > 1e-5 && rel < 2e-2, "{mode:?} attention: relative error {rel}");
+        }
+    }
+
+    #[test]
+    fn naive_attention_equals_burns() {
+        let device = Default::default();
+        let normal = |shape: [usize; 3]| {
+            Tensor::<TestBackend, 3>::random(shape, Distribution::Normal(0.0, 1.0), &device)
+        };
+        // Cross-attention: 7 queries over 5 keys, 3 heads of 4.
+        let (q, k, v) = (normal([2, 7, 12]), normal([2, 5, 12]), normal([2, 5, 12]));
+        let burns = attention(q.clone(), k.clone(), v.clone(), 3, Compute::F32, AttentionMode::Module);
+        let naive = attention(q.clone(), k.clone(), v.clone(), 3, Compute::F32, AttentionMode::Naive);
+        assert_eq!(naive.dims(), [2, 7, 12]);
+        let err = (naive - burns.clone()).abs().max().into_scalar();
+        assert!(err < 1e-5, "naive attention is {err} off burn's");
+        // One head is not three: the comparison can fail.
+        let one_head = attention(q, k, v, 1, Compute::F32, AttentionMode::Naive);
+        assert!((one_head - burns).abs().max().into_scalar() > 1e-2);
     }
 
     #[test]

@@ -7,7 +7,7 @@ use std::str::FromStr;
 
 use burn::backend::{Autodiff, Flex};
 use burn::tensor::backend::{AutodiffBackend, Backend};
-use model::layers::{Compute, ConvMode, Kernels, NormMode};
+use model::layers::{AttentionMode, Compute, ConvMode, Kernels, NormMode};
 
 /// The CPU backend.
 pub type Cpu = Flex;
@@ -152,10 +152,20 @@ pub fn dispatch_autodiff<W: OnAutodiff>(
 /// batch-16 step no slower (H200, 2026-12-19).
 pub fn fast_settings(spec: DeviceSpec) -> Kernels {
     match spec {
-        DeviceSpec::Cpu => Kernels { conv: ConvMode::Native, compute: Compute::F32, norm: NormMode::Matmul },
-        DeviceSpec::Cuda(_) => {
-            Kernels { conv: ConvMode::Gemm, compute: Compute::F32, norm: NormMode::Reduce }
-        }
+        DeviceSpec::Cpu => Kernels {
+            conv: ConvMode::Native,
+            compute: Compute::F32,
+            norm: NormMode::Matmul,
+            attention: AttentionMode::Module,
+        },
+        // Naive attention was a quarter faster than `module::attention` as a single bf16 op on
+        // an H200; in the model it is not measured yet (`bench model --attention naive`).
+        DeviceSpec::Cuda(_) => Kernels {
+            conv: ConvMode::Gemm,
+            compute: Compute::F32,
+            norm: NormMode::Reduce,
+            attention: AttentionMode::Module,
+        },
     }
 }
 

@@ -490,6 +490,10 @@ pub struct BenchModelArgs {
     /// `matmul` or `reduce` group-norm sums (default: the device's fast choice)
     #[arg(long)]
     pub norm: Option<String>,
+    /// `module` (burn's `module::attention`) or `naive` (two products and a softmax) attention
+    /// (default: the device's fast choice)
+    #[arg(long)]
+    pub attention: Option<String>,
     /// Clips the training step puts through the model at a time (gradient accumulation;
     /// default: the whole batch)
     #[arg(long)]

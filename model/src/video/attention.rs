@@ -14,7 +14,7 @@ use burn::tensor::activation::gelu;
 
 use super::resnet::{BlockOptions, group_norm, norm_params};
 use super::{space_into_tokens, time_into_tokens, tokens_into_space, tokens_into_time};
-use crate::layers::{Compute, Dense, GroupNorm, attention, dense_params};
+use crate::layers::{Compute, Dense, GroupNorm, Kernels, attention, dense_params};
 
 fn layer_norm<B: Backend>(c: usize, device: &B::Device) -> LayerNorm<B> {
     LayerNormConfig::new(c).init(device)
@@ -28,19 +28,19 @@ pub struct Attention<B: Backend> {
     pub value: Dense<B>,
     pub output: Dense<B>,
     pub heads: usize,
-    pub compute: Compute,
+    pub kernels: Kernels,
 }
 
 impl<B: Backend> Attention<B> {
-    pub fn new(c: usize, c_context: usize, heads: usize, compute: Compute, device: &B::Device) -> Self {
-        let d = |i, o| Dense::new(i, o, false, device).with_compute(compute);
+    pub fn new(c: usize, c_context: usize, heads: usize, kernels: Kernels, device: &B::Device) -> Self {
+        let d = |i, o| Dense::new(i, o, false, device).with_compute(kernels.compute);
         Self {
             query: d(c, c),
             key: d(c_context, c),
             value: d(c_context, c),
-            output: Dense::new(c, c, true, device).with_compute(compute),
+            output: Dense::new(c, c, true, device).with_compute(kernels.compute),
             heads,
-            compute,
+            kernels,
         }
     }
 
@@ -50,7 +50,7 @@ impl<B: Backend> Attention<B> {
         let q = self.query.forward(x);
         let k = self.key.forward(context.clone());
         let v = self.value.forward(context);
-        self.output.forward(attention(q, k, v, self.heads, self.compute))
+        self.output.forward(attention(q, k, v, self.heads, self.kernels.compute, self.kernels.attention))
     }
 }
 
@@ -106,9 +106,9 @@ impl<B: Backend> SpatialTransformer<B> {
             norm: group_norm(o.groups, c, o.kernels.norm, device),
             proj_in: Dense::new(c, c, true, device).with_compute(o.kernels.compute),
             norm_self: layer_norm(c, device),
-            self_attention: Attention::new(c, c, heads, o.kernels.compute, device),
+            self_attention: Attention::new(c, c, heads, o.kernels, device),
             norm_cross: layer_norm(c, device),
-            cross_attention: Attention::new(c, c_cond, heads, o.kernels.compute, device),
+            cross_attention: Attention::new(c, c_cond, heads, o.kernels, device),
             norm_ff: layer_norm(c, device),
             feed_forward: FeedForward::new(c, ff_mult, o.kernels.compute, device),
             proj_out: Dense::zeros(c, c, device).with_compute(o.kernels.compute),
@@ -157,7 +157,7 @@ impl<B: Backend> TemporalAttention<B> {
             norm: layer_norm(c, device),
             proj_in: Dense::new(c, c, true, device).with_compute(o.kernels.compute),
             position: burn::nn::Initializer::Normal { mean: 0.0, std: 0.02 }.init([frames, c], device),
-            attention: Attention::new(c, c, heads, o.kernels.compute, device),
+            attention: Attention::new(c, c, heads, o.kernels, device),
             proj_out: Dense::zeros(c, c, device).with_compute(o.kernels.compute),
             norm_ff: layer_norm(c, device),
             feed_forward,

@@ -66,11 +66,13 @@ pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
     let conv = parse(&args.conv, "`--conv` takes native, gemm or gemm-pixels")?;
     let compute = parse(&args.compute, "`--compute` takes f32 or bf16")?;
     let norm = parse(&args.norm, "`--norm` takes matmul or reduce")?;
+    let attention = parse(&args.attention, "`--attention` takes module or naive")?;
     // A flag given applies to every row; the rest are each phase's defaults.
     let pick = |d: Kernels| Kernels {
         conv: conv.unwrap_or(d.conv),
         compute: compute.unwrap_or(d.compute),
         norm: norm.unwrap_or(d.norm),
+        attention: attention.unwrap_or(d.attention),
     };
     let job = model::ModelBench {
         preset: args.preset,
@@ -88,18 +90,19 @@ pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
         println!("{}", serde_json::to_string_pretty(&rows)?);
     } else {
         println!(
-            "| preset | device | conv | compute | norm | what | batch | median ms | host ms | TFLOP/s |"
+            "| preset | device | conv | compute | norm | attention | what | batch | median ms | host ms | TFLOP/s |"
         );
-        println!("|---|---|---|---|---|---|---|---|---|---|");
+        println!("|---|---|---|---|---|---|---|---|---|---|---|");
         for r in &rows {
             let tf = r.tflops.map_or("-".into(), |t| format!("{t:.3}"));
             println!(
-                "| {} | {} | {:?} | {:?} | {:?} | {} | {} | {:.2} | {:.2} | {tf} |",
+                "| {} | {} | {:?} | {:?} | {:?} | {:?} | {} | {} | {:.2} | {:.2} | {tf} |",
                 r.preset,
                 r.device,
                 r.kernels.conv,
                 r.kernels.compute,
                 r.kernels.norm,
+                r.kernels.attention,
                 r.what,
                 r.batch,
                 r.timing.ms,

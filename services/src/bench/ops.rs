@@ -6,7 +6,7 @@
 use burn::prelude::*;
 use burn::tensor::Distribution;
 use burn::tensor::backend::AutodiffBackend;
-use model::layers::{Compute, Conv2d, ConvMode, GroupNorm, NormMode, attention};
+use model::layers::{AttentionMode, Compute, Conv2d, ConvMode, GroupNorm, NormMode, attention};
 use serde::{Deserialize, Serialize};
 
 use super::time;
@@ -106,16 +106,12 @@ impl OnBackend for OpsBench {
         let flops = 4.0 * (bn * heads) as f64 * (len * len * dh) as f64;
         for c in computes {
             let shape = format!("[{bn},{heads},{len},{dh}]");
-            let ms = time::<B, _>(&device, r, || attention(q.clone(), q.clone(), q.clone(), heads, c)).ms;
-            push("attention", shape.clone(), format!("burn {c:?}"), flops, ms);
-            let ms = time::<B, _>(&device, r, || {
-                let split = |x: Tensor<B, 3>| c.cast(x.reshape([bn, len, heads, dh]).swap_dims(1, 2));
-                let (q, k, v) = (split(q.clone()), split(q.clone()), split(q.clone()));
-                let w = burn::tensor::activation::softmax(q.matmul(k.transpose()).mul_scalar(0.125), 3);
-                c.output(w.matmul(v))
-            })
-            .ms;
-            push("attention", shape, format!("naive {c:?}"), flops, ms);
+            for mode in [AttentionMode::Module, AttentionMode::Naive] {
+                let ms =
+                    time::<B, _>(&device, r, || attention(q.clone(), q.clone(), q.clone(), heads, c, mode))
+                        .ms;
+                push("attention", shape.clone(), format!("{} {c:?}", attention_name(mode)), flops, ms);
+            }
         }
         rows
     }
@@ -178,9 +174,21 @@ impl OnAutodiff for BackwardBench {
         let (heads, len, dh) = (4, 1024, 64);
         let q = Tensor::<B, 3>::random([bn, len, heads * dh], Distribution::Normal(0.0, 1.0), &device);
         let flops = 3.0 * 4.0 * (bn * heads) as f64 * (len * len * dh) as f64;
-        let ms =
-            forward_backward(&device, r, &q, |q| attention(q.clone(), q.clone(), q, heads, Compute::Bf16));
-        push("attention", format!("[{bn},{heads},{len},{dh}]"), "burn Bf16", flops, ms);
+        for mode in [AttentionMode::Module, AttentionMode::Naive] {
+            let ms = forward_backward(&device, r, &q, |q| {
+                attention(q.clone(), q.clone(), q, heads, Compute::Bf16, mode)
+            });
+            let variant = format!("{} Bf16", attention_name(mode));
+            push("attention", format!("[{bn},{heads},{len},{dh}]"), &variant, flops, ms);
+        }
         rows
+    }
+}
+
+/// The rows' names for the two attentions (as before they were a model option).
+fn attention_name(mode: AttentionMode) -> &'static str {
+    match mode {
+        AttentionMode::Module => "burn",
+        AttentionMode::Naive => "naive",
     }
 }
