@@ -14,7 +14,7 @@ use burn::tensor::activation::gelu;
 
 use super::resnet::{BlockOptions, group_norm, norm_params};
 use super::{space_into_tokens, time_into_tokens, tokens_into_space, tokens_into_time};
-use crate::layers::{Compute, Dense, GroupNorm, Kernels, attention, dense_params};
+use crate::layers::{AttentionMode, Compute, Dense, GroupNorm, Kernels, attention, dense_params};
 
 fn layer_norm<B: Backend>(c: usize, device: &B::Device) -> LayerNorm<B> {
     LayerNormConfig::new(c).init(device)
@@ -28,7 +28,8 @@ pub struct Attention<B: Backend> {
     pub value: Dense<B>,
     pub output: Dense<B>,
     pub heads: usize,
-    pub kernels: Kernels,
+    pub compute: Compute,
+    pub mode: AttentionMode,
 }
 
 impl<B: Backend> Attention<B> {
@@ -40,7 +41,8 @@ impl<B: Backend> Attention<B> {
             value: d(c_context, c),
             output: Dense::new(c, c, true, device).with_compute(kernels.compute),
             heads,
-            kernels,
+            compute: kernels.compute,
+            mode: kernels.attention,
         }
     }
 
@@ -50,7 +52,7 @@ impl<B: Backend> Attention<B> {
         let q = self.query.forward(x);
         let k = self.key.forward(context.clone());
         let v = self.value.forward(context);
-        self.output.forward(attention(q, k, v, self.heads, self.kernels.compute, self.kernels.attention))
+        self.output.forward(attention(q, k, v, self.heads, self.compute, self.mode))
     }
 }
 
