@@ -105,6 +105,10 @@ impl OnAutodiff for ModelBench {
             let optim = OptimConfig { micro_batch: self.micro_batch, ..OptimConfig::default() };
             let mut trainer = Trainer::<AB>::new(model, optim, 0);
             let batch = Batch::<AB>::random(&cfg, self.train_batch, &device);
+            // The first step's update has no Adam moments yet; the second is the first to use
+            // the update's kernels that read them, 5-11 s of first uses on the GPU (2026-12-20).
+            // `time` warms up with one step: take the other here.
+            trainer.step(&batch);
             let timing = time::<AB, _>(&device, self.repeats.min(5), || {
                 trainer.step(&batch);
             });
