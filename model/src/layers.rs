@@ -78,8 +78,8 @@ pub enum AttentionMode {
     #[default]
     Module,
     /// `softmax(Q Kᵀ / √d) V` as two products and a softmax: a quarter faster than
-    /// `module::attention` on an H200 in bf16, where burn 0.21 takes no flash path for the
-    /// UNet's shapes (`bench ops`, docs/BENCHMARKS.md).
+    /// `module::attention` as a single bf16 op on an H200, where burn 0.21 takes no flash path
+    /// for the UNet's shapes, but no faster in a sampled clip (docs/BENCHMARKS.md).
     Naive,
 }
 

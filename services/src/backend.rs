@@ -159,7 +159,7 @@ pub fn fast_settings(spec: DeviceSpec) -> Kernels {
             attention: AttentionMode::Module,
         },
         // Naive attention was a quarter faster than `module::attention` as a single bf16 op on
-        // an H200; in the model it is not measured yet (`bench model --attention naive`).
+        // an H200, and no faster in a 20-step clip (`bench model --attention naive`).
         DeviceSpec::Cuda(_) => Kernels {
             conv: ConvMode::Gemm,
             compute: Compute::F32,
