@@ -118,9 +118,8 @@ impl OnBackend for OpsBench {
 }
 
 /// The same layers' training cost, forward and backward through burn's autodiff, at the shapes
-/// of the `paper` model's batch-2 training step (2 clips of 12 frames). In CubeCL's profile most
-/// of that step's time went to a hundred slow fused element-wise kernels (`docs/BENCHMARKS.md`,
-/// 2026-12-19): these rows say which layer's backward they belong to.
+/// of the `paper` model's batch-2 training step (2 clips of 12 frames), beside the same in
+/// `bench/ops_torch.py`: which layer's backward is furthest behind PyTorch's.
 pub struct BackwardBench {
     pub repeats: usize,
 }
