@@ -83,9 +83,10 @@ for what in "$@"; do
     paper-quick) step burn-paper-quick 240 $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1,16 --clip-steps 20 --train-batch 0 --repeats 3 ;;
     paper-b1) step burn-paper-b1 ${LIMIT:-400} $B bench model --preset paper --device cuda --json --conv ${CONV:-gemm} --compute ${COMPUTE:-f32} --batch 1 --clip-steps 20 --train-batch 0 --repeats 3 ${EXTRA:-} ;;
     profile-b1) step burn-paper-profile ${LIMIT:-200} env -C $P $B bench model --preset paper --device cuda --json --conv gemm --compute ${COMPUTE:-f32} --batch 1 --clip-steps 0 --train-batch 0 --repeats 2 ${EXTRA:-} ;;
-    profile-train) # per-kernel time of a batch-2 training step (the profile log holds the denoising step first;
-      # before 2026-12-20 the profiled step was the first to use the update's Adam-moment kernels)
-      step burn-paper-profile-train ${LIMIT:-300} env -C $P $B bench model --preset paper --device cuda --json --batch 1 --clip-steps 0 --train-batch 2 --repeats 1 ${EXTRA:-} ;;
+    profile-train) # per-kernel time of one training step, batch TB= (2) in micro-batches of MB= (TB); the profile
+      # log holds the denoising step first (before 2026-12-20 the profiled step was the first to use
+      # the update's Adam-moment kernels)
+      step burn-paper-profile-train ${LIMIT:-300} env -C $P $B bench model --preset paper --device cuda --json --batch 1 --clip-steps 0 --train-batch ${TB:-2} --micro-batch ${MB:-${TB:-2}} --repeats 1 ${EXTRA:-} ;;
     torch-profile) step torch-paper-profile 60 python3 bench/unet_torch.py model/presets/paper.json --profile ;;
     torch-train) step torch-paper-train 120 python3 bench/unet_torch.py model/presets/paper.json --flops "$FLOPS" --batch 1 --clip-steps 0 --train-batch 18 --repeats 6 ;;
     torch-quick) step torch-paper-quick 70 python3 bench/unet_torch.py model/presets/paper.json --flops "$FLOPS" --clip-steps 20 --train-batch 0 --repeats 5 ;;

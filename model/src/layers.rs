@@ -92,6 +92,46 @@ pub struct Kernels {
     pub compute: Compute,
     pub norm: NormMode,
     pub attention: AttentionMode,
+    /// Split-K for the weight gradients of a training step (0: off). The weight gradient of
+    /// `W X` is a product over the pixel (or token) dimension, tens of thousands long, whose
+    /// output is only the weight's `[O, K]`: burn's matmul kernels have no split over the
+    /// shared dimension, so it runs on a few dozen thread blocks of the GPU's hundred-odd SMs.
+    /// With a split, every product under autodiff is batched over groups of at most this many
+    /// rows of that dimension, and its weight gradient is the groups' products summed.
+    pub split_k: usize,
+}
+
+/// The number of groups that split `items` items of `per_item` rows each into groups of at most
+/// `chunk` rows (a group holds at least one item): the smallest divisor of `items` that does. 1
+/// (no split) when `chunk` is 0, the rows fit one group, or the groups would hold fewer than a
+/// quarter of `chunk` rows (`items` with no divisor near the size).
+pub fn split_groups(items: usize, per_item: usize, chunk: usize) -> usize {
+    if chunk == 0 || items * per_item <= chunk {
+        return 1;
+    }
+    let g = (1..=items).find(|g| items % g == 0 && (items / g) * per_item <= chunk.max(per_item));
+    match g {
+        Some(g) if (items / g) * per_item * 4 >= chunk => g,
+        _ => 1,
+    }
+}
+
+/// A divisor of `rows` near its square root (1 for fewer than 4,096 rows): the fold that
+/// turns a sum over `rows` into two sums over about `√rows` each.
+fn fold_rows(rows: usize) -> usize {
+    if rows < 4096 {
+        return 1;
+    }
+    let root = (rows as f64).sqrt() as usize;
+    (root..=rows).find(|k| rows.is_multiple_of(*k)).filter(|k| *k <= 4 * root).unwrap_or(1)
+}
+
+/// `W X` for a weight `[O, K]` and activations in `G` groups, `[G, K, P]` → `[G, O, P]`: one 2D
+/// product when `G = 1`, else the weight broadcast over the groups, so that autodiff computes
+/// its gradient as `G` products summed ([`Kernels::split_k`]).
+fn grouped_product<B: Backend>(weight: Tensor<B, 2>, cols: Tensor<B, 3>) -> Tensor<B, 3> {
+    let [g, k, p] = cols.dims();
+    if g == 1 { weight.matmul(cols.reshape([k, p])).unsqueeze() } else { weight.unsqueeze().matmul(cols) }
 }
 
 /// Parameters of a [`Dense`] layer.
@@ -126,6 +166,8 @@ pub struct Dense<B: Backend> {
     pub weight: Param<Tensor<B, 2>>,
     pub bias: Option<Param<Tensor<B, 1>>>,
     pub compute: Compute,
+    /// [`Kernels::split_k`].
+    pub split_k: usize,
 }
 
 impl<B: Backend> Dense<B> {
@@ -134,6 +176,7 @@ impl<B: Backend> Dense<B> {
             weight: uniform_init([d_in, d_out], d_in, device),
             bias: bias.then(|| uniform_init([d_out], d_in, device)),
             compute: Compute::F32,
+            split_k: 0,
         }
     }
 
@@ -143,11 +186,14 @@ impl<B: Backend> Dense<B> {
             weight: Initializer::Zeros.init([d_in, d_out], device),
             bias: Some(Initializer::Zeros.init([d_out], device)),
             compute: Compute::F32,
+            split_k: 0,
         }
     }
 
-    pub fn with_compute(mut self, c: Compute) -> Self {
-        self.compute = c;
+    /// The layer with `k`'s precision and split (the rest of `k` is for other layers).
+    pub fn with_kernels(mut self, k: Kernels) -> Self {
+        self.compute = k.compute;
+        self.split_k = k.split_k;
         self
     }
 
@@ -158,10 +204,23 @@ impl<B: Backend> Dense<B> {
         let d_in = dims[D - 1];
         let rows = x.shape().num_elements() / d_in;
         let w = self.compute.cast(self.weight.val());
-        let y = self.compute.cast(x.reshape([rows, d_in])).matmul(w);
+        let x = self.compute.cast(x.reshape([rows, d_in]));
+        let g = if B::ad_enabled(&x.device()) { split_groups(rows, 1, self.split_k) } else { 1 };
+        let y = if g == 1 {
+            x.matmul(w)
+        } else {
+            // [G, rows / G, d_in] @ [1, d_in, d_out]: contiguous reshapes, no copy.
+            let d_out = w.dims()[1];
+            x.reshape([g, rows / g, d_in]).matmul(w.unsqueeze()).reshape([rows, d_out])
+        };
         let mut y = self.compute.output(y);
         if let Some(b) = &self.bias {
-            y = y + b.val().unsqueeze();
+            let d_out = b.dims()[0];
+            let k = if B::ad_enabled(&y.device()) { fold_rows(rows) } else { 1 };
+            // The bias's gradient sums the rows. burn-cubecl sums each output column in one GPU
+            // thread, so the transformers' 110,592 rows a 256-wide layer took 8.5 ms on 256
+            // threads (H200). As `[k, rows/k, d_out]` the sum is over `k`, then over `rows/k`.
+            y = (y.reshape([k, rows / k, d_out]) + b.val().reshape([1, 1, d_out])).reshape([rows, d_out]);
         }
         let mut out = dims;
         out[D - 1] = y.dims()[1];
@@ -179,6 +238,8 @@ pub struct Conv2d<B: Backend> {
     pub stride: usize,
     pub mode: ConvMode,
     pub compute: Compute,
+    /// [`Kernels::split_k`], over whole images.
+    pub split_k: usize,
 }
 
 impl<B: Backend> Conv2d<B> {
@@ -193,6 +254,7 @@ impl<B: Backend> Conv2d<B> {
             stride,
             mode: ConvMode::Native,
             compute: Compute::F32,
+            split_k: 0,
         }
     }
 
@@ -205,9 +267,11 @@ impl<B: Backend> Conv2d<B> {
         self
     }
 
-    pub fn with_mode(mut self, mode: ConvMode, compute: Compute) -> Self {
-        self.mode = mode;
-        self.compute = compute;
+    /// The layer with `k`'s convolution, precision and split.
+    pub fn with_kernels(mut self, k: Kernels) -> Self {
+        self.mode = k.conv;
+        self.compute = k.compute;
+        self.split_k = k.split_k;
         self
     }
 
@@ -235,7 +299,8 @@ impl<B: Backend> Conv2d<B> {
 
     /// The convolution as one 2D product, `[O, K] @ [K, N·Ho·Wo]` with `K = 9C` (or `C` for
     /// 1x1), rather than a weight broadcast over the batch (`[1, O, K] @ [N, K, Ho·Wo]`, 11-12
-    /// TFLOP/s on an H100 without autotune; the 2D form was not measurably faster there).
+    /// TFLOP/s on an H100 without autotune; the 2D form was not measurably faster there). Under
+    /// autodiff with [`Kernels::split_k`], `G` products over groups of whole images.
     fn forward_gemm(&self, x: Tensor<B, 4>) -> Tensor<B, 4> {
         let [n, c, h, w] = x.dims();
         let [o, _, k, _] = self.weight.dims();
@@ -243,16 +308,23 @@ impl<B: Backend> Conv2d<B> {
         let (ho, wo) = (h.div_ceil(s), w.div_ceil(s));
         let x = self.compute.cast(x);
         let weight = self.weight.val();
+        let ad = B::ad_enabled(&x.device());
+        let g = if ad { split_groups(n, ho * wo, self.split_k) } else { 1 };
+        // An image tensor `[N, C', Ho, Wo]` as the groups' columns `[G, C', N/G·Ho·Wo]`.
+        let group = |v: Tensor<B, 4>| {
+            let c = v.dims()[1];
+            v.reshape([g, n / g, c, ho, wo]).swap_dims(1, 2)
+        };
         let (cols, weight) = if k == 1 {
             let cols = if s == 1 { x } else { x.slice(s![.., .., 0..h;2, 0..w;2]) };
-            (cols.swap_dims(0, 1).reshape([c, n * ho * wo]), weight.reshape([o, c]))
-        } else if !B::ad_enabled(&x.device()) {
+            (group(cols).reshape([g, c, n / g * ho * wo]), weight.reshape([o, c]))
+        } else if !ad {
             // Without autodiff: the 3x3 windows of the padded input as a strided view, `[N, C,
             // Ho, Wo, 3, 3]`, laid out as `[9C, N·Ho·Wo]` by one copy. (burn's unfold backward
             // walks the windows one by one, so training takes the concatenation below.)
             let xp = pad_zeros(x, [(0, 0), (0, 0), (1, 1), (1, 1)]);
             let windows: Tensor<B, 6> = xp.unfold::<5, _>(2, 3, s).unfold(3, 3, s);
-            let cols = windows.permute([1, 4, 5, 0, 2, 3]).reshape([9 * c, n * ho * wo]);
+            let cols = windows.permute([1, 4, 5, 0, 2, 3]).reshape([1, 9 * c, n * ho * wo]);
             // [O, C, 3, 3] as [O, 9C]: channels outer, (dy, dx) inner, as in the view.
             (cols, weight.reshape([o, 9 * c]))
         } else {
@@ -262,15 +334,19 @@ impl<B: Backend> Conv2d<B> {
                 for dx in 0..3 {
                     let v = xp.clone().slice(s![.., .., dy..dy + h, dx..dx + w]);
                     let v = if s == 1 { v } else { v.slice(s![.., .., 0..h;2, 0..w;2]) };
-                    views.push(v.swap_dims(0, 1));
+                    views.push(group(v));
                 }
             }
             // The nine views, (dy, dx) outer and channels inner, as the weight.
-            let cols = Tensor::cat(views, 0).reshape([9 * c, n * ho * wo]);
+            let cols = Tensor::cat(views, 1).reshape([g, 9 * c, n / g * ho * wo]);
             (cols, weight.permute([0, 2, 3, 1]).reshape([o, 9 * c]))
         };
-        let y = self.compute.output(self.compute.cast(weight).matmul(cols));
-        y.reshape([o, n, ho, wo]).swap_dims(0, 1)
+        let y = self.compute.output(grouped_product(self.compute.cast(weight), cols));
+        if g == 1 {
+            y.reshape([o, n, ho, wo]).swap_dims(0, 1)
+        } else {
+            y.reshape([g, o, n / g, ho, wo]).swap_dims(1, 2).reshape([n, o, ho, wo])
+        }
     }
 
     /// [`Self::forward_gemm`]'s product with the pixels as rows, `[N·Ho·Wo, K] @ [K, O]`:
@@ -305,6 +381,8 @@ pub struct TemporalConv<B: Backend> {
     pub bias: Param<Tensor<B, 1>>,
     pub mode: ConvMode,
     pub compute: Compute,
+    /// [`Kernels::split_k`], over whole frames.
+    pub split_k: usize,
 }
 
 impl<B: Backend> TemporalConv<B> {
@@ -314,7 +392,15 @@ impl<B: Backend> TemporalConv<B> {
         } else {
             (uniform_init([c_out, c_in, 3], c_in * 3, device), uniform_init([c_out], c_in * 3, device))
         };
-        Self { weight, bias, mode: ConvMode::Native, compute: Compute::F32 }
+        Self { weight, bias, mode: ConvMode::Native, compute: Compute::F32, split_k: 0 }
+    }
+
+    /// The layer with `k`'s convolution, precision and split.
+    pub fn with_kernels(mut self, k: Kernels) -> Self {
+        self.mode = k.conv;
+        self.compute = k.compute;
+        self.split_k = k.split_k;
+        self
     }
 
     /// # Shapes
@@ -334,16 +420,29 @@ impl<B: Backend> TemporalConv<B> {
         let xc = self.compute.cast(x);
         let xp = pad_zeros(xc, [(0, 0), (1, 1), (0, 0), (0, 0), (0, 0)]);
         // [B, T, 3, C, H, W]: a strided view copied once without autodiff (see `Conv2d`).
-        let shifted: Tensor<B, 6> = if B::ad_enabled(&xp.device()) {
+        let ad = B::ad_enabled(&xp.device());
+        let shifted: Tensor<B, 6> = if ad {
             Tensor::stack((0..3).map(|k| xp.clone().slice(s![.., k..k + t, .., .., ..])).collect(), 2)
         } else {
             xp.unfold::<6, _>(1, 3, 1).permute([0, 1, 5, 2, 3, 4])
         };
-        // One 2D product, [O, 3C] @ [3C, B·T·H·W], as in `Conv2d`.
-        let cols = shifted.permute([2, 3, 0, 1, 4, 5]).reshape([3 * c, b * t * h * w]);
+        // One 2D product, [O, 3C] @ [3C, B·T·H·W], as in `Conv2d` (and its split over frames).
+        let (n, g) = (b * t, if ad { split_groups(b * t, h * w, self.split_k) } else { 1 });
+        // (`[B, T]` is split only under autodiff, where `shifted` is contiguous: unfolded, the
+        // split would cost a copy of its own.)
+        let cols = if g == 1 {
+            shifted.permute([2, 3, 0, 1, 4, 5]).reshape([1, 3 * c, n * h * w])
+        } else {
+            let shifted = shifted.reshape([g, n / g, 3, c, h, w]);
+            shifted.permute([0, 2, 3, 1, 4, 5]).reshape([g, 3 * c, n / g * h * w])
+        };
         let weight = self.weight.val().permute([0, 2, 1]).reshape([o, 3 * c]);
-        let y = self.compute.output(self.compute.cast(weight).matmul(cols));
-        let y = y.reshape([o, b, t, h, w]).permute([1, 2, 0, 3, 4]);
+        let y = self.compute.output(grouped_product(self.compute.cast(weight), cols));
+        let y = if g == 1 {
+            y.reshape([o, b, t, h, w]).permute([1, 2, 0, 3, 4])
+        } else {
+            y.reshape([g, o, n / g, h, w]).swap_dims(1, 2).reshape([b, t, o, h, w])
+        };
         y + per_channel(self.bias.val(), [b, t, o, 1, 1], 2)
     }
 }
@@ -520,9 +619,11 @@ mod tests {
         assert_eq!(Compute::Bf16.cast(x.clone()).dtype(), DType::BF16);
         assert_eq!(Compute::Bf16.output(Compute::Bf16.cast(x.clone())).dtype(), DType::F32);
         for mode in [ConvMode::Native, ConvMode::Gemm, ConvMode::GemmPixels] {
-            let conv = Conv2d::<B>::new(8, 16, 3, 1, device).with_mode(mode, Compute::F32);
+            let conv = Conv2d::<B>::new(8, 16, 3, 1, device)
+                .with_kernels(Kernels { conv: mode, ..Default::default() });
             let reference = conv.forward(x.clone());
-            let conv = conv.with_mode(mode, Compute::Bf16);
+            let conv =
+                conv.with_kernels(Kernels { conv: mode, compute: Compute::Bf16, ..Default::default() });
             let y = conv.forward(x.clone());
             assert_eq!(conv.weight.val().dtype(), DType::F32, "master weights stay f32");
             assert_eq!(y.dtype(), DType::F32, "{mode:?}: the result is f32");
@@ -600,6 +701,83 @@ mod tests {
                 assert!(err < 1e-4, "{dims:?} {mode:?}: {err}");
             }
         }
+    }
+
+    #[test]
+    fn split_groups_divide_the_items() {
+        assert_eq!(split_groups(6, 16, 32), 3, "two 16-row images a group");
+        assert_eq!(split_groups(6, 16, 0), 1, "0 is off");
+        assert_eq!(split_groups(6, 16, 96), 1, "the rows fit one group");
+        assert_eq!(split_groups(6, 64, 32), 6, "an image is the smallest group");
+        assert_eq!(split_groups(96, 1, 40), 3, "the smallest divisor whose groups fit");
+        assert_eq!(split_groups(101, 1, 32), 1, "a prime count would give groups of one row");
+    }
+
+    /// Split-K changes how autodiff sums a weight gradient, not what it is: outputs and the
+    /// gradients of the input and the weight match the unsplit layer's, for every layer that
+    /// splits (each test shape splits into three groups).
+    #[test]
+    fn split_k_keeps_outputs_and_gradients() {
+        type Ad = Autodiff<TestBackend>;
+        let device = Default::default();
+        // y, ∂(Σy²)/∂x and ∂(Σy²)/∂w, flattened.
+        fn run<const D: usize, const W: usize>(
+            x: &Tensor<TestBackend, D>,
+            weight: &Param<Tensor<Ad, W>>,
+            f: impl Fn(Tensor<Ad, D>) -> Tensor<Ad, D>,
+        ) -> Vec<f32> {
+            let x = Tensor::<Ad, D>::from_inner(x.clone()).require_grad();
+            let y = f(x.clone());
+            let grads = y.clone().square().sum().backward();
+            let parts = [
+                y.inner().flatten::<1>(0, D - 1),
+                x.grad(&grads).unwrap().flatten::<1>(0, D - 1),
+                weight.grad(&grads).unwrap().flatten::<1>(0, W - 1),
+            ];
+            Tensor::cat(parts.to_vec(), 0).into_data().to_vec().unwrap()
+        }
+        let compare = |what: &str, a: Vec<f32>, b: Vec<f32>| {
+            assert_eq!(a.len(), b.len());
+            // Relative to the value: the weight gradients sum thousands of rows in f32.
+            let err = a.iter().zip(&b).map(|(a, b)| (a - b).abs() / (1.0 + a.abs())).fold(0.0, f32::max);
+            assert!(err < 1e-5, "{what}: max relative difference {err}");
+        };
+        let kernels = |split_k| Kernels { conv: ConvMode::Gemm, split_k, ..Kernels::default() };
+        let normal = Distribution::Normal(0.0, 1.0);
+
+        // Six 4x4 images (16 rows each), groups of at most 32 rows: three groups.
+        assert_eq!(split_groups(6, 16, 32), 3);
+        let x = Tensor::<TestBackend, 4>::random([6, 5, 4, 4], normal, &device);
+        for (k, s) in [(3, 1), (3, 2), (1, 1)] {
+            let conv = Conv2d::<Ad>::new(5, 7, k, s, &device).with_kernels(kernels(0));
+            let unsplit = run(&x, &conv.weight, |x| conv.forward(x));
+            // (Cloned once its lazily initialised weights exist, so that they are shared.)
+            let split = conv.clone().with_kernels(kernels(if s == 2 { 8 } else { 32 }));
+            compare(&format!("conv k={k} s={s}"), unsplit, run(&x, &split.weight, |x| split.forward(x)));
+        }
+        // Two clips of three frames of 4x4: three groups of two frames.
+        let xt = Tensor::<TestBackend, 5>::random([2, 3, 5, 4, 4], normal, &device);
+        let conv = TemporalConv::<Ad>::new(5, 7, false, &device).with_kernels(kernels(0));
+        let unsplit = run(&xt, &conv.weight, |x| conv.forward(x));
+        let split = conv.clone().with_kernels(kernels(32));
+        compare("temporal conv", unsplit, run(&xt, &split.weight, |x| split.forward(x)));
+        // 4,096 token rows, groups of at most 1,400 rows: four groups of 1,024.
+        assert_eq!(split_groups(4096, 1, 1400), 4);
+        let xd = Tensor::<TestBackend, 3>::random([2, 2048, 5], normal, &device);
+        let dense = Dense::<Ad>::new(5, 7, true, &device);
+        let unsplit = run(&xd, &dense.weight, |x| dense.forward(x));
+        let split = dense.clone().with_kernels(kernels(1400));
+        compare("dense", unsplit, run(&xd, &split.weight, |x| split.forward(x)));
+        // Under autodiff the bias is added over rows folded 64 x 64: its gradient is still the
+        // rows' sum of ∂(Σy²)/∂y = 2y, and the output the one without autodiff.
+        assert_eq!(fold_rows(4096), 64);
+        let y = split.forward(Tensor::from_inner(xd.clone()));
+        let grads = y.clone().square().sum().backward();
+        let bias = split.bias.as_ref().unwrap().grad(&grads).unwrap();
+        let rows_sum = y.clone().inner().mul_scalar(2.0).reshape([4096, 7]).sum_dim(0).reshape([7]);
+        compare("dense bias", bias.into_data().to_vec().unwrap(), rows_sum.into_data().to_vec().unwrap());
+        let plain = split.valid().forward(xd.clone());
+        compare("dense output", y.inner().into_data().to_vec().unwrap(), plain.into_data().to_vec().unwrap());
     }
 
     #[test]

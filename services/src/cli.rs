@@ -494,6 +494,10 @@ pub struct BenchModelArgs {
     /// (default: the device's fast choice)
     #[arg(long)]
     pub attention: Option<String>,
+    /// Split-K of the training step's weight gradients: the products batched over groups of at
+    /// most this many pixel rows (0: one product; default: the device's choice)
+    #[arg(long)]
+    pub split_k: Option<usize>,
     /// Clips the training step puts through the model at a time (gradient accumulation;
     /// default: the whole batch)
     #[arg(long)]

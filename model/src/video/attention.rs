@@ -34,12 +34,12 @@ pub struct Attention<B: Backend> {
 
 impl<B: Backend> Attention<B> {
     pub fn new(c: usize, c_context: usize, heads: usize, kernels: Kernels, device: &B::Device) -> Self {
-        let d = |i, o| Dense::new(i, o, false, device).with_compute(kernels.compute);
+        let d = |i, o| Dense::new(i, o, false, device).with_kernels(kernels);
         Self {
             query: d(c, c),
             key: d(c_context, c),
             value: d(c_context, c),
-            output: Dense::new(c, c, true, device).with_compute(kernels.compute),
+            output: Dense::new(c, c, true, device).with_kernels(kernels),
             heads,
             compute: kernels.compute,
             mode: kernels.attention,
@@ -64,10 +64,10 @@ pub struct FeedForward<B: Backend> {
 }
 
 impl<B: Backend> FeedForward<B> {
-    pub fn new(c: usize, mult: usize, compute: Compute, device: &B::Device) -> Self {
+    pub fn new(c: usize, mult: usize, kernels: Kernels, device: &B::Device) -> Self {
         Self {
-            proj_in: Dense::new(c, 2 * mult * c, true, device).with_compute(compute),
-            proj_out: Dense::new(mult * c, c, true, device).with_compute(compute),
+            proj_in: Dense::new(c, 2 * mult * c, true, device).with_kernels(kernels),
+            proj_out: Dense::new(mult * c, c, true, device).with_kernels(kernels),
         }
     }
 
@@ -106,14 +106,14 @@ impl<B: Backend> SpatialTransformer<B> {
     ) -> Self {
         Self {
             norm: group_norm(o.groups, c, o.kernels.norm, device),
-            proj_in: Dense::new(c, c, true, device).with_compute(o.kernels.compute),
+            proj_in: Dense::new(c, c, true, device).with_kernels(o.kernels),
             norm_self: layer_norm(c, device),
             self_attention: Attention::new(c, c, heads, o.kernels, device),
             norm_cross: layer_norm(c, device),
             cross_attention: Attention::new(c, c_cond, heads, o.kernels, device),
             norm_ff: layer_norm(c, device),
-            feed_forward: FeedForward::new(c, ff_mult, o.kernels.compute, device),
-            proj_out: Dense::zeros(c, c, device).with_compute(o.kernels.compute),
+            feed_forward: FeedForward::new(c, ff_mult, o.kernels, device),
+            proj_out: Dense::zeros(c, c, device).with_kernels(o.kernels),
         }
     }
 
@@ -153,14 +153,14 @@ impl<B: Backend> TemporalAttention<B> {
         o: BlockOptions,
         device: &B::Device,
     ) -> Self {
-        let mut feed_forward = FeedForward::new(c, ff_mult, o.kernels.compute, device);
-        feed_forward.proj_out = Dense::zeros(ff_mult * c, c, device).with_compute(o.kernels.compute);
+        let mut feed_forward = FeedForward::new(c, ff_mult, o.kernels, device);
+        feed_forward.proj_out = Dense::zeros(ff_mult * c, c, device).with_kernels(o.kernels);
         Self {
             norm: layer_norm(c, device),
-            proj_in: Dense::new(c, c, true, device).with_compute(o.kernels.compute),
+            proj_in: Dense::new(c, c, true, device).with_kernels(o.kernels),
             position: burn::nn::Initializer::Normal { mean: 0.0, std: 0.02 }.init([frames, c], device),
             attention: Attention::new(c, c, heads, o.kernels, device),
-            proj_out: Dense::zeros(c, c, device).with_compute(o.kernels.compute),
+            proj_out: Dense::zeros(c, c, device).with_kernels(o.kernels),
             norm_ff: layer_norm(c, device),
             feed_forward,
         }

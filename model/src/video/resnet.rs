@@ -42,12 +42,11 @@ pub struct BlockOptions {
 
 impl<B: Backend> ResBlock2d<B> {
     pub fn new(c_in: usize, c_out: usize, c_time: usize, o: BlockOptions, device: &B::Device) -> Self {
-        let conv =
-            |i, k: usize| Conv2d::new(i, c_out, k, 1, device).with_mode(o.kernels.conv, o.kernels.compute);
+        let conv = |i, k: usize| Conv2d::new(i, c_out, k, 1, device).with_kernels(o.kernels);
         Self {
             norm1: group_norm(o.groups, c_in, o.kernels.norm, device),
             conv1: conv(c_in, 3),
-            time: Dense::new(c_time, c_out, true, device).with_compute(o.kernels.compute),
+            time: Dense::new(c_time, c_out, true, device).with_kernels(o.kernels),
             norm2: group_norm(o.groups, c_out, o.kernels.norm, device),
             dropout: DropoutConfig::new(o.dropout).init(),
             conv2: conv(c_out, 3).zeroed(),
@@ -82,12 +81,7 @@ pub struct TemporalConvBlock<B: Backend> {
 impl<B: Backend> TemporalConvBlock<B> {
     pub fn new(c: usize, depth: usize, o: BlockOptions, device: &B::Device) -> Self {
         let convs = (0..depth)
-            .map(|i| {
-                let mut conv = TemporalConv::new(c, c, i + 1 == depth, device);
-                conv.mode = o.kernels.conv;
-                conv.compute = o.kernels.compute;
-                conv
-            })
+            .map(|i| TemporalConv::new(c, c, i + 1 == depth, device).with_kernels(o.kernels))
             .collect();
         Self { norms: (0..depth).map(|_| group_norm(o.groups, c, o.kernels.norm, device)).collect(), convs }
     }

@@ -354,7 +354,7 @@ impl UNet3dConfig {
         let t = self.time_dim();
         let b = self.base_channels;
         let o = self.options();
-        let conv = |i, c, k, s| Conv2d::new(i, c, k, s, device).with_mode(o.kernels.conv, o.kernels.compute);
+        let conv = |i, c, k, s| Conv2d::new(i, c, k, s, device).with_kernels(o.kernels);
         let level = |(layers, resample): &(Vec<LayerPlan>, bool), up: bool| {
             let c = layers.last().expect("a layer").c_out;
             Level {
@@ -368,8 +368,8 @@ impl UNet3dConfig {
             time_embed: vec![Dense::new(b, t, true, device), Dense::new(t, t, true, device)],
             cond_norm: TokenNorm::new(self.cond_dim, device),
             cond_embed: vec![
-                Dense::new(self.cond_dim, 4 * self.cond_dim, true, device).with_compute(o.kernels.compute),
-                Dense::new(4 * self.cond_dim, self.cond_dim, true, device).with_compute(o.kernels.compute),
+                Dense::new(self.cond_dim, 4 * self.cond_dim, true, device).with_kernels(o.kernels),
+                Dense::new(4 * self.cond_dim, self.cond_dim, true, device).with_kernels(o.kernels),
             ],
             cond_position: burn::nn::Initializer::Normal { mean: 0.0, std: 0.02 }
                 .init([self.cond_tokens, self.cond_dim], device),

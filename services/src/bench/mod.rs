@@ -73,6 +73,7 @@ pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
         compute: compute.unwrap_or(d.compute),
         norm: norm.unwrap_or(d.norm),
         attention: attention.unwrap_or(d.attention),
+        split_k: args.split_k.unwrap_or(d.split_k),
     };
     let job = model::ModelBench {
         preset: args.preset,
@@ -90,19 +91,20 @@ pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
         println!("{}", serde_json::to_string_pretty(&rows)?);
     } else {
         println!(
-            "| preset | device | conv | compute | norm | attention | what | batch | median ms | host ms | TFLOP/s |"
+            "| preset | device | conv | compute | norm | attention | split-k | what | batch | median ms | host ms | TFLOP/s |"
         );
-        println!("|---|---|---|---|---|---|---|---|---|---|---|");
+        println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
         for r in &rows {
             let tf = r.tflops.map_or("-".into(), |t| format!("{t:.3}"));
             println!(
-                "| {} | {} | {:?} | {:?} | {:?} | {:?} | {} | {} | {:.2} | {:.2} | {tf} |",
+                "| {} | {} | {:?} | {:?} | {:?} | {:?} | {} | {} | {} | {:.2} | {:.2} | {tf} |",
                 r.preset,
                 r.device,
                 r.kernels.conv,
                 r.kernels.compute,
                 r.kernels.norm,
                 r.kernels.attention,
+                r.kernels.split_k,
                 r.what,
                 r.batch,
                 r.timing.ms,

@@ -6,7 +6,9 @@
 use burn::prelude::*;
 use burn::tensor::Distribution;
 use burn::tensor::backend::AutodiffBackend;
-use model::layers::{AttentionMode, Compute, Conv2d, ConvMode, GroupNorm, NormMode, attention};
+use model::layers::{
+    AttentionMode, Compute, Conv2d, ConvMode, Dense, GroupNorm, Kernels, NormMode, attention,
+};
 use serde::{Deserialize, Serialize};
 
 use super::time;
@@ -62,7 +64,11 @@ impl OnBackend for OpsBench {
         let flops = 2.0 * (bn * px * px) as f64 * (ch * ch * 9) as f64;
         for mode in [ConvMode::Native, ConvMode::Gemm] {
             for c in computes {
-                let conv = Conv2d::new(ch, ch, 3, 1, &device).with_mode(mode, c);
+                let conv = Conv2d::new(ch, ch, 3, 1, &device).with_kernels(Kernels {
+                    conv: mode,
+                    compute: c,
+                    ..Default::default()
+                });
                 let ms = time::<B, _>(&device, r, || conv.forward(x.clone())).ms;
                 push("conv3x3", format!("[{bn},{ch},{px},{px}]->{ch}"), format!("{mode:?} {c:?}"), flops, ms);
             }
@@ -89,6 +95,29 @@ impl OnBackend for OpsBench {
             ] {
                 let ms = time::<B, _>(&device, r, || lhs.clone().matmul(rhs.clone())).ms;
                 push("conv product", shape.clone(), format!("{variant}, Bf16"), flops, ms);
+            }
+        }
+
+        // Their weight gradients in a batch-2 training step (24 frames), `dY Xᵀ`, `[O, N·H·W] @
+        // [N·H·W, 9C]`: a product whose output is only the weight's size. As one product, and
+        // split over groups of frames and summed (split-K, `Kernels::split_k`), in the layouts
+        // the split convolution gives autodiff (`[G, O, P]`, `[G, 9C, P]`).
+        for (c, px) in [(128, 64), (256, 32), (384, 16), (512, 8)] {
+            let (m, n, p) = (c, 9 * c, 24 * px * px);
+            let flops = 2.0 * (m * n * p) as f64;
+            for frames in [24, 6, 2] {
+                let g = 24 / frames;
+                let rand = |d: [usize; 3]| {
+                    Compute::Bf16.cast(Tensor::<B, 3>::random(d, Distribution::Normal(0.0, 1.0), &device))
+                };
+                let (dy, cols) = (rand([g, m, p / g]), rand([g, n, p / g]));
+                let ms =
+                    time::<B, _>(&device, r, || dy.clone().matmul(cols.clone().transpose()).sum_dim(0)).ms;
+                let variant = match g {
+                    1 => "one product, Bf16".to_string(),
+                    _ => format!("{g} groups of {frames} frames, summed, Bf16"),
+                };
+                push("conv weight gradient", format!("{m}x{p}x{n}"), variant, flops, ms);
             }
         }
 
@@ -124,6 +153,9 @@ pub struct BackwardBench {
     pub repeats: usize,
 }
 
+/// The split-K rows' group size: two 64x64 frames, eight 32x32 ones.
+const SPLIT_K: usize = 8192;
+
 /// Median milliseconds of `f(x)` summed, differentiated, and `x`'s gradient read out.
 fn forward_backward<B: AutodiffBackend, const D: usize>(
     device: &B::Device,
@@ -156,10 +188,14 @@ impl OnAutodiff for BackwardBench {
             let flops = 3.0 * 2.0 * (bn * px * px) as f64 * (ch * ch * 9) as f64;
             // The element-wise rows in TB/s of the forward's f32 traffic (one read, one write).
             let bytes = 2.0 * (bn * ch * px * px * 4) as f64;
-            let conv = Conv2d::new(ch, ch, 3, 1, &device).with_mode(ConvMode::Gemm, Compute::Bf16);
+            let kernels = Kernels { conv: ConvMode::Gemm, compute: Compute::Bf16, ..Default::default() };
+            let conv = Conv2d::new(ch, ch, 3, 1, &device).with_kernels(kernels);
             let norm = GroupNorm::new(32, ch, &device).with_mode(NormMode::Reduce);
             let ms = forward_backward(&device, r, &x, |x| conv.forward(x));
             push("conv3x3", shape.clone(), "Gemm Bf16", flops, ms);
+            let split = conv.clone().with_kernels(Kernels { split_k: SPLIT_K, ..kernels });
+            let ms = forward_backward(&device, r, &x, |x| split.forward(x));
+            push("conv3x3", shape.clone(), &format!("Gemm Bf16 split-k {SPLIT_K}"), flops, ms);
             let ms = forward_backward(&device, r, &x, |x| norm.forward(x));
             push("group norm", shape.clone(), "Reduce f32 (TB/s)", bytes, ms);
             let ms = forward_backward(&device, r, &x, burn::tensor::activation::silu);
@@ -172,6 +208,18 @@ impl OnAutodiff for BackwardBench {
         // Spatial self-attention at 32 px: 4 heads of 64 over 1024 tokens.
         let (heads, len, dh) = (4, 1024, 64);
         let q = Tensor::<B, 3>::random([bn, len, heads * dh], Distribution::Normal(0.0, 1.0), &device);
+        // Its 256 → 256 projections (the dense layers of the transformers), with and without split-K.
+        let flops = 3.0 * 2.0 * (bn * len) as f64 * (256 * 256) as f64;
+        for split_k in [0, SPLIT_K] {
+            let dense = Dense::new(256, 256, true, &device).with_kernels(Kernels {
+                compute: Compute::Bf16,
+                split_k,
+                ..Default::default()
+            });
+            let variant = format!("Bf16 split-k {split_k}");
+            let ms = forward_backward(&device, r, &q, |q| dense.forward(q));
+            push("dense 256->256", format!("[{bn},{len},256]"), &variant, flops, ms);
+        }
         let flops = 3.0 * 4.0 * (bn * heads) as f64 * (len * len * dh) as f64;
         for mode in [AttentionMode::Module, AttentionMode::Naive] {
             let ms = forward_backward(&device, r, &q, |q| {
