@@ -2,7 +2,7 @@ use burn::backend::Flex;
 use burn::nn::GroupNormConfig;
 use burn::prelude::*;
 use burn::tensor::Distribution;
-use model::layers::{Compute, Conv2d, ConvMode, TemporalConv};
+use model::layers::{Conv2d, ConvMode, Kernels, TemporalConv};
 use std::time::Instant;
 
 fn time<F: FnMut()>(name: &str, mut f: F) {
@@ -37,7 +37,8 @@ fn main() {
     time("conv3x3 native", || {
         let _ = c.forward(x.clone()).into_data();
     });
-    let cg = Conv2d::<Flex>::new(32, 32, 3, 1, &d).with_mode(ConvMode::Gemm, Compute::F32);
+    let cg = Conv2d::<Flex>::new(32, 32, 3, 1, &d)
+        .with_kernels(Kernels { conv: ConvMode::Gemm, ..Default::default() });
     time("conv3x3 gemm", || {
         let _ = cg.forward(x.clone()).into_data();
     });
