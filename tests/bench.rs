@@ -13,7 +13,8 @@ fn column(extra: &[&str], key: &str) -> Vec<(String, String)> {
     let out = s.cmd(&args).output().unwrap();
     assert!(out.status.success(), "bench failed: {}", String::from_utf8_lossy(&out.stderr));
     let rows: Vec<Value> = serde_json::from_slice(&out.stdout).expect("a JSON array of rows");
-    rows.iter().map(|r| (r["what"].as_str().unwrap().into(), r[key].as_str().unwrap().into())).collect()
+    let text = |v: &Value| v.as_str().map_or_else(|| v.to_string(), String::from);
+    rows.iter().map(|r| (r["what"].as_str().unwrap().into(), text(&r[key]))).collect()
 }
 
 #[test]
@@ -32,4 +33,13 @@ fn an_attention_flag_applies_to_every_row() {
     assert_eq!(rows.len(), 3, "{rows:?}");
     assert!(rows.iter().all(|(_, a)| a == "naive"), "{rows:?}");
     assert!(column(&[], "attention").iter().all(|(_, a)| a == "module"));
+}
+
+#[test]
+fn a_split_k_flag_reaches_the_training_step() {
+    // The im2col convolutions split too, so the tiny model's training step runs every split path.
+    let rows = column(&["--split-k", "64", "--conv", "gemm"], "split_k");
+    assert_eq!(rows.len(), 3, "{rows:?}");
+    assert!(rows.iter().all(|(_, k)| k == "64"), "{rows:?}");
+    assert!(column(&[], "split_k").iter().all(|(_, k)| k == "0"), "the CPU does not split");
 }
