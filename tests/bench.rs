@@ -38,8 +38,11 @@ fn an_attention_flag_applies_to_every_row() {
 #[test]
 fn a_split_k_flag_reaches_the_training_step() {
     // The im2col convolutions split too, so the tiny model's training step runs every split path.
-    let rows = column(&["--split-k", "64", "--conv", "gemm"], "split_k");
-    assert_eq!(rows.len(), 3, "{rows:?}");
-    assert!(rows.iter().all(|(_, k)| k == "64"), "{rows:?}");
+    let args = ["--split-k", "64", "--split-k-dense", "32", "--conv", "gemm"];
+    for (key, rows) in [("split_k", "64"), ("split_k_dense", "32")] {
+        let column = column(&args, key);
+        assert_eq!(column.len(), 3, "{column:?}");
+        assert!(column.iter().all(|(_, k)| k == rows), "{key}: {column:?}");
+    }
     assert!(column(&[], "split_k").iter().all(|(_, k)| k == "0"), "the CPU does not split");
 }

@@ -96,9 +96,13 @@ pub struct Kernels {
     /// `W X` is a product over the pixel (or token) dimension, tens of thousands long, whose
     /// output is only the weight's `[O, K]`: burn's matmul kernels have no split over the
     /// shared dimension, so it runs on a few dozen thread blocks of the GPU's hundred-odd SMs.
-    /// With a split, every product under autodiff is batched over groups of at most this many
-    /// rows of that dimension, and its weight gradient is the groups' products summed.
+    /// With a split, every convolution's product under autodiff is batched over groups of at
+    /// most this many rows of that dimension, and its weight gradient is the groups' products
+    /// summed.
     pub split_k: usize,
+    /// The same for the dense layers, whose weights are small (a 256 → 256 layer over 24,576
+    /// rows was 60 % slower split in groups of 8,192 rows on an H200, forward and backward).
+    pub split_k_dense: usize,
 }
 
 /// The number of groups that split `items` items of `per_item` rows each into groups of at most
@@ -166,7 +170,7 @@ pub struct Dense<B: Backend> {
     pub weight: Param<Tensor<B, 2>>,
     pub bias: Option<Param<Tensor<B, 1>>>,
     pub compute: Compute,
-    /// [`Kernels::split_k`].
+    /// [`Kernels::split_k_dense`].
     pub split_k: usize,
 }
 
@@ -193,7 +197,7 @@ impl<B: Backend> Dense<B> {
     /// The layer with `k`'s precision and split (the rest of `k` is for other layers).
     pub fn with_kernels(mut self, k: Kernels) -> Self {
         self.compute = k.compute;
-        self.split_k = k.split_k;
+        self.split_k = k.split_k_dense;
         self
     }
 
@@ -742,7 +746,8 @@ mod tests {
             let err = a.iter().zip(&b).map(|(a, b)| (a - b).abs() / (1.0 + a.abs())).fold(0.0, f32::max);
             assert!(err < 1e-5, "{what}: max relative difference {err}");
         };
-        let kernels = |split_k| Kernels { conv: ConvMode::Gemm, split_k, ..Kernels::default() };
+        let kernels =
+            |split_k| Kernels { conv: ConvMode::Gemm, split_k, split_k_dense: split_k, ..Kernels::default() };
         let normal = Distribution::Normal(0.0, 1.0);
 
         // Six 4x4 images (16 rows each), groups of at most 32 rows: three groups.

@@ -158,6 +158,7 @@ pub fn fast_settings(spec: DeviceSpec) -> Kernels {
             norm: NormMode::Matmul,
             attention: AttentionMode::Module,
             split_k: 0,
+            split_k_dense: 0,
         },
         // Naive attention was a quarter faster than `module::attention` as a single bf16 op on
         // an H200, and no faster in a 20-step clip (`bench model --attention naive`).
@@ -167,6 +168,7 @@ pub fn fast_settings(spec: DeviceSpec) -> Kernels {
             norm: NormMode::Reduce,
             attention: AttentionMode::Module,
             split_k: 0,
+            split_k_dense: 0,
         },
     }
 }
@@ -175,11 +177,13 @@ pub fn fast_settings(spec: DeviceSpec) -> Kernels {
 /// pass stores at half the size of f32 ones (f32 operands were 3 % faster at 37 % more memory),
 /// and the weight gradients are split over groups of 1,024 rows: the paper's batch of 18 took
 /// 5.1 s a step against 8.1 s unsplit (H200, 2026-12-20; groups of 512 to 32,768 rows: 5.0 to
-/// 6.1 s).
+/// 6.1 s), the dense layers' included (a convolutions-only split is not measured yet).
 pub fn training_settings(spec: DeviceSpec) -> Kernels {
     match spec {
         DeviceSpec::Cpu => fast_settings(spec),
-        DeviceSpec::Cuda(_) => Kernels { compute: Compute::Bf16, split_k: 1024, ..fast_settings(spec) },
+        DeviceSpec::Cuda(_) => {
+            Kernels { compute: Compute::Bf16, split_k: 1024, split_k_dense: 1024, ..fast_settings(spec) }
+        }
     }
 }
 

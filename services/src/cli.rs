@@ -498,6 +498,9 @@ pub struct BenchModelArgs {
     /// most this many pixel rows (0: one product; default: the device's choice)
     #[arg(long)]
     pub split_k: Option<usize>,
+    /// The same for the dense layers (default: the device's choice)
+    #[arg(long)]
+    pub split_k_dense: Option<usize>,
     /// Clips the training step puts through the model at a time (gradient accumulation;
     /// default: the whole batch)
     #[arg(long)]

@@ -74,6 +74,7 @@ pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
         norm: norm.unwrap_or(d.norm),
         attention: attention.unwrap_or(d.attention),
         split_k: args.split_k.unwrap_or(d.split_k),
+        split_k_dense: args.split_k_dense.unwrap_or(d.split_k_dense),
     };
     let job = model::ModelBench {
         preset: args.preset,
@@ -91,13 +92,13 @@ pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
         println!("{}", serde_json::to_string_pretty(&rows)?);
     } else {
         println!(
-            "| preset | device | conv | compute | norm | attention | split-k | what | batch | median ms | host ms | TFLOP/s |"
+            "| preset | device | conv | compute | norm | attention | split-k (conv / dense) | what | batch | median ms | host ms | TFLOP/s |"
         );
         println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
         for r in &rows {
             let tf = r.tflops.map_or("-".into(), |t| format!("{t:.3}"));
             println!(
-                "| {} | {} | {:?} | {:?} | {:?} | {:?} | {} | {} | {} | {:.2} | {:.2} | {tf} |",
+                "| {} | {} | {:?} | {:?} | {:?} | {:?} | {} / {} | {} | {} | {:.2} | {:.2} | {tf} |",
                 r.preset,
                 r.device,
                 r.kernels.conv,
@@ -105,6 +106,7 @@ pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
                 r.kernels.norm,
                 r.kernels.attention,
                 r.kernels.split_k,
+                r.kernels.split_k_dense,
                 r.what,
                 r.batch,
                 r.timing.ms,

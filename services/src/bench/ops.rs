@@ -213,7 +213,7 @@ impl OnAutodiff for BackwardBench {
         for split_k in [0, SPLIT_K] {
             let dense = Dense::new(256, 256, true, &device).with_kernels(Kernels {
                 compute: Compute::Bf16,
-                split_k,
+                split_k_dense: split_k,
                 ..Default::default()
             });
             let variant = format!("Bf16 split-k {split_k}");
