@@ -110,14 +110,15 @@ pub struct Kernels {
 /// (no split) when `chunk` is 0, the rows fit one group, or the groups would hold fewer than a
 /// quarter of `chunk` rows (`items` with no divisor near the size).
 pub fn split_groups(items: usize, per_item: usize, chunk: usize) -> usize {
-    if chunk == 0 || items * per_item <= chunk {
+    let rows = items * per_item;
+    if chunk == 0 || rows <= chunk {
         return 1;
     }
-    let g = (1..=items).find(|g| items % g == 0 && (items / g) * per_item <= chunk.max(per_item));
-    match g {
-        Some(g) if (items / g) * per_item * 4 >= chunk => g,
-        _ => 1,
-    }
+    // Fewer groups than `fewest` overfill them, more than `most` hold under a quarter of
+    // `chunk`: only divisors in between are searched (every forward pass calls this).
+    let fewest = rows.div_ceil(chunk.max(per_item));
+    let most = (4 * rows / chunk).min(items);
+    (fewest..=most).find(|g| items.is_multiple_of(*g)).unwrap_or(1)
 }
 
 /// A divisor of `rows` near its square root (1 for fewer than 4,096 rows): the fold that
@@ -127,7 +128,7 @@ fn fold_rows(rows: usize) -> usize {
         return 1;
     }
     let root = (rows as f64).sqrt() as usize;
-    (root..=rows).find(|k| rows.is_multiple_of(*k)).filter(|k| *k <= 4 * root).unwrap_or(1)
+    (root..=4 * root).find(|k| rows.is_multiple_of(*k)).unwrap_or(1)
 }
 
 /// `W X` for a weight `[O, K]` and activations in `G` groups, `[G, K, P]` → `[G, O, P]`: one 2D
@@ -209,7 +210,8 @@ impl<B: Backend> Dense<B> {
         let rows = x.shape().num_elements() / d_in;
         let w = self.compute.cast(self.weight.val());
         let x = self.compute.cast(x.reshape([rows, d_in]));
-        let g = if B::ad_enabled(&x.device()) { split_groups(rows, 1, self.split_k) } else { 1 };
+        let ad = B::ad_enabled(&x.device());
+        let g = if ad { split_groups(rows, 1, self.split_k) } else { 1 };
         let y = if g == 1 {
             x.matmul(w)
         } else {
@@ -220,7 +222,7 @@ impl<B: Backend> Dense<B> {
         let mut y = self.compute.output(y);
         if let Some(b) = &self.bias {
             let d_out = b.dims()[0];
-            let k = if B::ad_enabled(&y.device()) { fold_rows(rows) } else { 1 };
+            let k = if ad { fold_rows(rows) } else { 1 };
             // The bias's gradient sums the rows. burn-cubecl sums each output column in one GPU
             // thread, so the transformers' 110,592 rows a 256-wide layer took 8.5 ms on 256
             // threads (H200). As `[k, rows/k, d_out]` the sum is over `k`, then over `rows/k`.
