@@ -459,6 +459,9 @@ pub struct BenchOpsArgs {
     pub device: String,
     #[arg(long, default_value_t = 10)]
     pub repeats: usize,
+    /// Only the matrix products (to compare matmul kernels)
+    #[arg(long)]
+    pub products: bool,
     /// Print JSON
     #[arg(long)]
     pub json: bool,
@@ -511,6 +514,10 @@ pub struct BenchModelArgs {
     pub checkpointing: Checkpointing,
     #[arg(long, default_value_t = 10)]
     pub repeats: usize,
+    /// Sample the host's CPU time during each row's timed calls and write a flame graph and a
+    /// summary per row into this folder (needs the `host-profile` build feature)
+    #[arg(long)]
+    pub host_profile: Option<PathBuf>,
     /// Print JSON
     #[arg(long)]
     pub json: bool,

@@ -1,5 +1,6 @@
 //! `mmsim bench`: measurements, printed as Markdown tables or JSON.
 
+pub mod host_profile;
 pub mod model;
 pub mod ops;
 pub mod pipeline;
@@ -15,6 +16,7 @@ use crate::backend::{
     Checkpointing, DeviceSpec, dispatch, dispatch_autodiff, fast_settings, training_settings,
 };
 use crate::cli::{BenchModelArgs, BenchOpsArgs};
+use host_profile::HostProfiler;
 use ::model::layers::Kernels;
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -34,25 +36,41 @@ pub struct Timing {
 
 /// Times `repeats` calls of `f` after a warm-up call, waiting for the device after each call;
 /// what a call returns is kept until the device has finished it.
-fn time<B: Backend, T>(device: &B::Device, repeats: usize, mut f: impl FnMut() -> T) -> Timing {
+fn time<B: Backend, T>(device: &B::Device, repeats: usize, f: impl FnMut() -> T) -> Timing {
+    time_profiled::<B, T>(device, repeats, None, f).expect("no profile to write")
+}
+
+/// [`time`], with the timed calls (not the warm-up) under a host profile when one is given.
+fn time_profiled<B: Backend, T>(
+    device: &B::Device,
+    repeats: usize,
+    profile: Option<(&HostProfiler, &str)>,
+    mut f: impl FnMut() -> T,
+) -> Result<Timing> {
     // On a GPU the first call compiles and autotunes its kernels: say how long that took.
     let t = Instant::now();
     let out = f();
     let _ = B::sync(device);
     drop(out);
     tracing::info!(seconds = t.elapsed().as_secs_f64(), "warm-up call");
-    let (ms, host_ms): (Vec<f64>, Vec<f64>) = (0..repeats)
-        .map(|_| {
-            let t = Instant::now();
-            let out = f();
-            let host = t.elapsed().as_secs_f64() * 1e3;
-            let _ = B::sync(device);
-            let ms = t.elapsed().as_secs_f64() * 1e3;
-            drop(out);
-            (ms, host)
-        })
-        .unzip();
-    Timing { ms: median(ms), host_ms: median(host_ms) }
+    let mut timed = || -> (Vec<f64>, Vec<f64>) {
+        (0..repeats)
+            .map(|_| {
+                let t = Instant::now();
+                let out = f();
+                let host = t.elapsed().as_secs_f64() * 1e3;
+                let _ = B::sync(device);
+                let ms = t.elapsed().as_secs_f64() * 1e3;
+                drop(out);
+                (ms, host)
+            })
+            .unzip()
+    };
+    let (ms, host_ms) = match profile {
+        Some((profiler, name)) => profiler.profile(name, timed)?,
+        None => timed(),
+    };
+    Ok(Timing { ms: median(ms), host_ms: median(host_ms) })
 }
 
 pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
@@ -86,6 +104,7 @@ pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
         clip_steps: args.clip_steps,
         micro_batch: args.micro_batch,
         repeats: args.repeats.max(1),
+        host_profile: args.host_profile.map(HostProfiler::new).transpose()?,
     };
     let rows = dispatch_autodiff(device, args.checkpointing, job)??;
     if args.json {
@@ -120,8 +139,10 @@ pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
 pub fn run_ops(args: BenchOpsArgs) -> Result<ExitCode> {
     let device: DeviceSpec = args.device.parse().map_err(|e: String| anyhow!(e))?;
     let repeats = args.repeats.max(1);
-    let mut rows = dispatch(device, ops::OpsBench { repeats })?;
-    rows.extend(dispatch_autodiff(device, Checkpointing::None, ops::BackwardBench { repeats })?);
+    let mut rows = dispatch(device, ops::OpsBench { repeats, products_only: args.products })?;
+    if !args.products {
+        rows.extend(dispatch_autodiff(device, Checkpointing::None, ops::BackwardBench { repeats })?);
+    }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&rows)?);
     } else {

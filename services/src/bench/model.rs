@@ -18,7 +18,8 @@ use model::training::{OptimConfig, Trainer};
 use serde::{Deserialize, Serialize};
 use shared_types::pipeline::SamplerKind;
 
-use super::{Timing, time};
+use super::host_profile::HostProfiler;
+use super::{Timing, time_profiled};
 use crate::backend::{DeviceSpec, OnAutodiff};
 
 /// One measurement.
@@ -50,6 +51,14 @@ pub struct ModelBench {
     /// Gradient accumulation in the training step ([`OptimConfig::micro_batch`]).
     pub micro_batch: Option<usize>,
     pub repeats: usize,
+    /// Where to write a host profile of each row's timed calls.
+    pub host_profile: Option<HostProfiler>,
+}
+
+impl ModelBench {
+    fn profile<'a>(&'a self, name: &'a str) -> Option<(&'a HostProfiler, &'a str)> {
+        self.host_profile.as_ref().map(|p| (p, name))
+    }
 }
 
 impl OnAutodiff for ModelBench {
@@ -77,9 +86,10 @@ impl OnAutodiff for ModelBench {
             let context = batch.frames.clone().slice(s![.., 0..h, .., .., ..]);
             let noisy = batch.frames.clone().slice(s![.., h..t, .., .., ..]);
             let tokens = Tensor::<Inner<AB>, 3>::zeros([b, cfg.condition_tokens(), cfg.feature_dim], &device);
-            let timing = time::<Inner<AB>, _>(&device, self.repeats, || {
+            let name = format!("denoise-b{b}");
+            let timing = time_profiled::<Inner<AB>, _>(&device, self.repeats, self.profile(&name), || {
                 let _ = sim.denoise(noisy.clone(), context.clone(), &vec![500; b], tokens.clone());
-            });
+            })?;
             rows.push(row("denoise", b, timing, Some(cfg.unet.flops(b)), self.kernels));
             tracing::info!(batch = b, ms = timing.ms, host_ms = timing.host_ms, "denoising step");
         }
@@ -87,9 +97,10 @@ impl OnAutodiff for ModelBench {
         let batch = Batch::<Inner<AB>>::random(&cfg, 1, &device);
         for &steps in self.clip_steps.iter().filter(|&&s| s > 0) {
             let sampler = SamplerConfig { kind: SamplerKind::DpmSolver2M, steps, eta: 0.0 };
-            let timing = time::<Inner<AB>, _>(&device, self.repeats.min(5), || {
+            let name = format!("clip-{steps}");
+            let timing = time_profiled::<Inner<AB>, _>(&device, self.repeats.min(5), self.profile(&name), || {
                 let _ = sim.predict(&batch, &schedule, sampler, &mut Noise::new(3));
-            });
+            })?;
             rows.push(row(
                 &format!("clip@{steps}"),
                 1,
@@ -109,9 +120,10 @@ impl OnAutodiff for ModelBench {
             // the update's kernels that read them, 5-11 s of first uses on the GPU (2026-12-20).
             // `time` warms up with one step: take the other here.
             trainer.step(&batch);
-            let timing = time::<AB, _>(&device, self.repeats.min(5), || {
+            let name = format!("train-b{}", self.train_batch);
+            let timing = time_profiled::<AB, _>(&device, self.repeats.min(5), self.profile(&name), || {
                 trainer.step(&batch);
-            });
+            })?;
             // Forward, and backward at twice its cost.
             let what = match self.micro_batch {
                 Some(m) if m < self.train_batch => format!("train step, micro-batches of {m}"),
