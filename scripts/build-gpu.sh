@@ -6,11 +6,24 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 # cudarc picks its CUDA API version at build time; the GPU machine's driver speaks CUDA 13.
 export CUDARC_CUDA_VERSION="${CUDARC_CUDA_VERSION:-13000}"
-cargo build --release -j2 --features "${FEATURES:-cuda}" --target-dir target/cuda --bin mmsim
+FEATURES="${FEATURES:-cuda,host-profile}"
+# burn-cubecl-fusion with one patch (scripts/patches/): a build without autotune takes the fused
+# matrix products' kernel from MMSIM_FUSED_MATMUL instead of always burn's default, so that the
+# candidates autotune would time can be compared on the GPU (docs/GPU.md). The patch source goes
+# in through `--config`, which rewrites Cargo.lock's entry for the crate: the lock is restored.
+cargo fetch --locked --target x86_64-unknown-linux-gnu
+FUSION=target/cuda/patched/burn-cubecl-fusion-0.21.0
+rm -rf "$FUSION" && mkdir -p target/cuda/patched
+tar -xzf "$(ls ~/.cargo/registry/cache/*/burn-cubecl-fusion-0.21.0.crate | head -1)" -C target/cuda/patched
+patch -s -d "$FUSION" -p1 < scripts/patches/burn-cubecl-fusion-matmul-selector.patch
+cp Cargo.lock target/cuda/Cargo.lock.orig
+trap 'cp target/cuda/Cargo.lock.orig Cargo.lock' EXIT
+PATCH=(--config "patch.crates-io.burn-cubecl-fusion.path='$FUSION'")
+cargo build --release -j2 "${PATCH[@]}" --features "$FEATURES" --target-dir target/cuda --bin mmsim
 if [[ "${1:-}" == "--tests" ]]; then
   # The model's tests, CUDA ones included, as a binary to run there. Selecting services too
   # gives every dependency the binary's features, so nothing is compiled a second time.
-  cargo test --release -j2 --features "services/${FEATURES:-cuda}" --target-dir target/cuda -p model -p services --lib --no-run --message-format=json \
+  cargo test --release -j2 "${PATCH[@]}" --features "$(sed 's/\([^,]*\)/services\/\1/g' <<< "$FEATURES")" --target-dir target/cuda -p model -p services --lib --no-run --message-format=json \
     | python3 -c 'import json,sys
 for l in sys.stdin:
     m=json.loads(l)
@@ -25,7 +38,8 @@ cp target/cuda/release/mmsim gpu-bin/
 ldd gpu-bin/mmsim | awk '/=> \//{print $3}' \
   | grep -vE '/(libc|libm|libdl|libpthread|librt|libgcc_s|ld-linux[^/]*|libcuda)\.so' \
   | xargs -r -I{} cp -L {} gpu-bin/lib/
-strip gpu-bin/mmsim
+# The symbol table stays (host-profile's flame graphs name functions by it); line tables go.
+strip --strip-debug gpu-bin/mmsim
 [[ -f gpu-bin/model-tests ]] && strip gpu-bin/model-tests
 # One archive: the device call's carry takes at most 64 MiB, and the raw folder is larger.
 tar czf gpu-bundle.tgz -C gpu-bin . && rm -rf gpu-bin && mkdir gpu-bin && mv gpu-bundle.tgz gpu-bin/bundle.tgz

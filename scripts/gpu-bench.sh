@@ -6,7 +6,8 @@
 #        EXTRA= more `bench model` flags for paper-b1, profile-b1 and train, CONV= and COMPUTE=
 #        paper-b1's convolution and precision (f32, sampling's default; bf16 before 2026-12-19),
 #        MB= and TB= the training step's micro-batch and batch (2 and 18),
-#        AUTOTUNE= (CubeCL's autotune level, for a cuda-autotune build)
+#        AUTOTUNE= (CubeCL's autotune level, for a cuda-autotune build), MMSIM_FUSED_MATMUL= the
+#        fused matrix products' kernel (see `products`), SELECTORS= those `products` compares
 set -uo pipefail
 cd "$(dirname "$0")/.."
 # The device tool brings back at most 8 files from $OUT: everything is written to $W and packed
@@ -87,6 +88,15 @@ for what in "$@"; do
       # log holds the denoising step first (before 2026-12-20 the profiled step was the first to use
       # the update's Adam-moment kernels)
       step burn-paper-profile-train ${LIMIT:-300} env -C $P $B bench model --preset paper --device cuda --json --batch 1 --clip-steps 0 --train-batch ${TB:-2} --micro-batch ${MB:-${TB:-2}} --repeats 1 ${EXTRA:-} ;;
+    host-b1) # where the host's time goes in batch-1 denoising steps (a host-profile build)
+      step burn-paper-host-b1 ${LIMIT:-150} $B bench model --preset paper --device cuda --json --batch 1 --clip-steps 0 --train-batch 0 --repeats 20 --host-profile $W/host-profile ${EXTRA:-} ;;
+    host-train) # the same for the training step, batch TB= (18) in micro-batches of MB= (9)
+      step burn-paper-host-train ${LIMIT:-200} $B bench model --preset paper --device cuda --json --batch 1 --clip-steps 0 --train-batch ${TB:-18} --micro-batch ${MB:-9} --repeats 2 --host-profile $W/host-profile ${EXTRA:-} ;;
+    products) # the matrix product rows of `ops` with each fused-matmul kernel of SELECTORS= (the
+      # patched burn-cubecl-fusion of build-gpu.sh reads MMSIM_FUSED_MATMUL; fused_simple_Cmma is burn's default)
+      for sel in ${SELECTORS:-fused_simple_Cmma fused_simple_Mma fused_double_buffering_Mma fused_double_buffering_specialized_Mma}; do
+        step $sel-products ${LIMIT:-150} env MMSIM_FUSED_MATMUL=$sel $B bench ops --device cuda --json --repeats 10 --products
+      done ;;
     torch-profile) step torch-paper-profile 60 python3 bench/unet_torch.py model/presets/paper.json --profile ;;
     torch-train) step torch-paper-train 120 python3 bench/unet_torch.py model/presets/paper.json --flops "$FLOPS" --batch 1 --clip-steps 0 --train-batch 18 --repeats 6 ;;
     torch-quick) step torch-paper-quick 70 python3 bench/unet_torch.py model/presets/paper.json --flops "$FLOPS" --clip-steps 20 --train-batch 0 --repeats 5 ;;

@@ -36,6 +36,9 @@ impl Row {
 
 pub struct OpsBench {
     pub repeats: usize,
+    /// Only the matrix products (the `matmul`, `conv product` and `conv weight gradient` rows),
+    /// to compare matmul kernels.
+    pub products_only: bool,
 }
 
 impl OnBackend for OpsBench {
@@ -62,7 +65,8 @@ impl OnBackend for OpsBench {
         let (bn, ch, px) = (192, 128, 32);
         let x = Tensor::<B, 4>::random([bn, ch, px, px], Distribution::Normal(0.0, 1.0), &device);
         let flops = 2.0 * (bn * px * px) as f64 * (ch * ch * 9) as f64;
-        for mode in [ConvMode::Native, ConvMode::Gemm] {
+        let modes = if self.products_only { vec![] } else { vec![ConvMode::Native, ConvMode::Gemm] };
+        for mode in modes {
             for c in computes {
                 let conv = Conv2d::new(ch, ch, 3, 1, &device).with_kernels(Kernels {
                     conv: mode,
@@ -121,6 +125,9 @@ impl OnBackend for OpsBench {
             }
         }
 
+        if self.products_only {
+            return rows;
+        }
         let bytes = 2.0 * (bn * ch * px * px * 4) as f64;
         for mode in [NormMode::Matmul, NormMode::Reduce] {
             let norm = GroupNorm::new(32, ch, &device).with_mode(mode);
