@@ -168,6 +168,7 @@ pub enum ServiceKindArg {
 }
 
 #[derive(Debug, Subcommand)]
+#[allow(clippy::large_enum_variant)] // parsed once per run
 pub enum BenchCommand {
     /// One-way hop latency and throughput between two processes: iceoryx2 against a Unix socket
     Transport(BenchTransportArgs),

@@ -16,6 +16,8 @@ use anyhow::Result;
 const FREQUENCY: i32 = 1999;
 
 pub struct HostProfiler {
+    // (Never built without the feature: `new` refuses.)
+    #[cfg_attr(not(feature = "host-profile"), allow(dead_code))]
     dir: PathBuf,
 }
 

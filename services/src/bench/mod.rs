@@ -16,8 +16,8 @@ use crate::backend::{
     Checkpointing, DeviceSpec, dispatch, dispatch_autodiff, fast_settings, training_settings,
 };
 use crate::cli::{BenchModelArgs, BenchOpsArgs};
-use host_profile::HostProfiler;
 use ::model::layers::Kernels;
+use host_profile::HostProfiler;
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));

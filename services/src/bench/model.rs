@@ -98,9 +98,10 @@ impl OnAutodiff for ModelBench {
         for &steps in self.clip_steps.iter().filter(|&&s| s > 0) {
             let sampler = SamplerConfig { kind: SamplerKind::DpmSolver2M, steps, eta: 0.0 };
             let name = format!("clip-{steps}");
-            let timing = time_profiled::<Inner<AB>, _>(&device, self.repeats.min(5), self.profile(&name), || {
-                let _ = sim.predict(&batch, &schedule, sampler, &mut Noise::new(3));
-            })?;
+            let timing =
+                time_profiled::<Inner<AB>, _>(&device, self.repeats.min(5), self.profile(&name), || {
+                    let _ = sim.predict(&batch, &schedule, sampler, &mut Noise::new(3));
+                })?;
             rows.push(row(
                 &format!("clip@{steps}"),
                 1,
