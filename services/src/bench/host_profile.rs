@@ -4,7 +4,7 @@
 //! says whether the host spends that time issuing work (burn, CubeCL) or waiting in the driver.
 //!
 //! Each profiled row writes `DIR/NAME.svg` (a flame graph) and `DIR/NAME.txt` (samples by
-//! thread, and the functions holding the most samples). Built only with the `host-profile`
+//! thread and by crate, and the functions holding the most samples). Built only with the `host-profile`
 //! feature (`scripts/build-gpu.sh` has it); without it the flag is refused.
 
 use std::path::PathBuf;

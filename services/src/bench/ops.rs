@@ -65,16 +65,15 @@ impl OnBackend for OpsBench {
         let (bn, ch, px) = (192, 128, 32);
         let x = Tensor::<B, 4>::random([bn, ch, px, px], Distribution::Normal(0.0, 1.0), &device);
         let flops = 2.0 * (bn * px * px) as f64 * (ch * ch * 9) as f64;
-        let modes = if self.products_only { vec![] } else { vec![ConvMode::Native, ConvMode::Gemm] };
-        for mode in modes {
-            for c in computes {
-                let conv = Conv2d::new(ch, ch, 3, 1, &device).with_kernels(Kernels {
-                    conv: mode,
-                    compute: c,
-                    ..Default::default()
-                });
-                let ms = time::<B, _>(&device, r, || conv.forward(x.clone())).ms;
-                push("conv3x3", format!("[{bn},{ch},{px},{px}]->{ch}"), format!("{mode:?} {c:?}"), flops, ms);
+        if !self.products_only {
+            for mode in [ConvMode::Native, ConvMode::Gemm] {
+                for c in computes {
+                    let kernels = Kernels { conv: mode, compute: c, ..Default::default() };
+                    let conv = Conv2d::new(ch, ch, 3, 1, &device).with_kernels(kernels);
+                    let ms = time::<B, _>(&device, r, || conv.forward(x.clone())).ms;
+                    let shape = format!("[{bn},{ch},{px},{px}]->{ch}");
+                    push("conv3x3", shape, format!("{mode:?} {c:?}"), flops, ms);
+                }
             }
         }
 
