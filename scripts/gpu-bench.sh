@@ -7,7 +7,8 @@
 #        paper-b1's convolution and precision (f32, sampling's default; bf16 before 2026-12-19),
 #        MB= and TB= the training step's micro-batch and batch (2 and 18),
 #        AUTOTUNE= (CubeCL's autotune level, for a cuda-autotune build), MMSIM_FUSED_MATMUL= the
-#        fused matrix products' kernel (see `products`), SELECTORS= those `products` compares
+#        fused matrix products' kernel (see `products`), SELECTORS= those `products` compares,
+#        MMSIM_ATTENTION= the attention kernel (see `attention`), ATTENTIONS= those `attention` compares
 set -uo pipefail
 cd "$(dirname "$0")/.."
 # The device tool brings back at most 8 files from $OUT: everything is written to $W and packed
@@ -95,7 +96,12 @@ for what in "$@"; do
     products) # the matrix product rows of `ops` with each fused-matmul kernel of SELECTORS= (the
       # patched burn-cubecl-fusion of build-gpu.sh reads MMSIM_FUSED_MATMUL; fused_simple_Cmma is burn's default)
       for sel in ${SELECTORS:-fused_simple_Cmma fused_simple_Mma fused_double_buffering_Mma fused_double_buffering_specialized_Mma}; do
-        step $sel-products ${LIMIT:-150} env MMSIM_FUSED_MATMUL=$sel $B bench ops --device cuda --json --repeats 10 --products
+        step $sel-products ${LIMIT:-150} env MMSIM_FUSED_MATMUL=$sel $B bench ops --device cuda --json --repeats 10 --only products
+      done ;;
+    attention) # the attention rows of `ops` with each attention kernel of ATTENTIONS= (the patched
+      # burn-cubecl of build-gpu.sh reads MMSIM_ATTENTION; fallback, the naive one, is burn's default)
+      for att in ${ATTENTIONS:-fallback unit blackbox_accelerated_2_planes_p_1-1 blackbox_accelerated_4_planes_p_1-1 blackbox_accelerated_8_planes_p_1-1}; do
+        step $att-attention ${LIMIT:-60} env MMSIM_ATTENTION=$att $B bench ops --device cuda --json --repeats 10 --only attention
       done ;;
     torch-profile) step torch-paper-profile 60 python3 bench/unet_torch.py model/presets/paper.json --profile ;;
     torch-train) step torch-paper-train 120 python3 bench/unet_torch.py model/presets/paper.json --flops "$FLOPS" --batch 1 --clip-steps 0 --train-batch 18 --repeats 6 ;;

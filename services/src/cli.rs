@@ -167,6 +167,15 @@ pub enum ServiceKindArg {
     PatternSink,
 }
 
+/// A group of `bench ops` rows, to time one kind of kernel alone.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum OpsGroup {
+    /// The matrix products: the `matmul`, `conv product` and `conv weight gradient` rows
+    Products,
+    /// The `attention` rows
+    Attention,
+}
+
 #[derive(Debug, Subcommand)]
 #[allow(clippy::large_enum_variant)] // parsed once per run
 pub enum BenchCommand {
@@ -460,9 +469,9 @@ pub struct BenchOpsArgs {
     pub device: String,
     #[arg(long, default_value_t = 10)]
     pub repeats: usize,
-    /// Only the matrix products (to compare matmul kernels)
-    #[arg(long)]
-    pub products: bool,
+    /// Only one group of rows: `products` (to compare matmul kernels) or `attention`
+    #[arg(long, value_enum)]
+    pub only: Option<OpsGroup>,
     /// Print JSON
     #[arg(long)]
     pub json: bool,

@@ -139,8 +139,8 @@ pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
 pub fn run_ops(args: BenchOpsArgs) -> Result<ExitCode> {
     let device: DeviceSpec = args.device.parse().map_err(|e: String| anyhow!(e))?;
     let repeats = args.repeats.max(1);
-    let mut rows = dispatch(device, ops::OpsBench { repeats, products_only: args.products })?;
-    if !args.products {
+    let mut rows = dispatch(device, ops::OpsBench { repeats, only: args.only })?;
+    if args.only.is_none() {
         rows.extend(dispatch_autodiff(device, Checkpointing::None, ops::BackwardBench { repeats })?);
     }
     if args.json {

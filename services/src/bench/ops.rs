@@ -13,6 +13,7 @@ use serde::{Deserialize, Serialize};
 
 use super::time;
 use crate::backend::{OnAutodiff, OnBackend};
+use crate::cli::OpsGroup;
 
 /// One measurement.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -36,9 +37,8 @@ impl Row {
 
 pub struct OpsBench {
     pub repeats: usize,
-    /// Only the matrix products (the `matmul`, `conv product` and `conv weight gradient` rows),
-    /// to compare matmul kernels.
-    pub products_only: bool,
+    /// Only one group of rows (all when `None`).
+    pub only: Option<OpsGroup>,
 }
 
 impl OnBackend for OpsBench {
@@ -51,21 +51,16 @@ impl OnBackend for OpsBench {
             rows.push(Row::new(op, shape, variant, flops, ms))
         };
         let computes = [Compute::F32, Compute::Bf16];
+        let wanted = |group| self.only.is_none_or(|only| only == group);
 
-        let n = 4096;
-        let a = Tensor::<B, 2>::random([n, n], Distribution::Normal(0.0, 1.0), &device);
-        let b = Tensor::<B, 2>::random([n, n], Distribution::Normal(0.0, 1.0), &device);
-        for c in computes {
-            let (a, b) = (c.cast(a.clone()), c.cast(b.clone()));
-            let ms = time::<B, _>(&device, r, || a.clone().matmul(b.clone())).ms;
-            push("matmul", format!("{n}x{n}x{n}"), format!("{c:?}"), 2.0 * (n as f64).powi(3), ms);
+        if wanted(OpsGroup::Products) {
+            self.products::<B>(&device, &mut push);
         }
-
-        // 3x3 convolution, [192, 128, 32, 32] → 128 channels: 12 frames of a batch of 16 at 32 px.
-        let (bn, ch, px) = (192, 128, 32);
-        let x = Tensor::<B, 4>::random([bn, ch, px, px], Distribution::Normal(0.0, 1.0), &device);
-        let flops = 2.0 * (bn * px * px) as f64 * (ch * ch * 9) as f64;
-        if !self.products_only {
+        // 3x3 convolution and group norm, [192, 128, 32, 32] (12 frames of a batch of 16 at 32 px).
+        if self.only.is_none() {
+            let (bn, ch, px) = (192, 128, 32);
+            let x = Tensor::<B, 4>::random([bn, ch, px, px], Distribution::Normal(0.0, 1.0), &device);
+            let flops = 2.0 * (bn * px * px) as f64 * (ch * ch * 9) as f64;
             for mode in [ConvMode::Native, ConvMode::Gemm] {
                 for c in computes {
                     let kernels = Kernels { conv: mode, compute: c, ..Default::default() };
@@ -75,6 +70,70 @@ impl OnBackend for OpsBench {
                     push("conv3x3", shape, format!("{mode:?} {c:?}"), flops, ms);
                 }
             }
+            let bytes = 2.0 * (bn * ch * px * px * 4) as f64;
+            for mode in [NormMode::Matmul, NormMode::Reduce] {
+                let norm = GroupNorm::new(32, ch, &device).with_mode(mode);
+                // Reported as TB/s of f32 traffic (one read, one write), not FLOP/s.
+                let ms = time::<B, _>(&device, r, || norm.forward(x.clone())).ms;
+                push(
+                    "group norm",
+                    format!("[{bn},{ch},{px},{px}]"),
+                    format!("{mode:?} f32 (TB/s)"),
+                    bytes,
+                    ms,
+                );
+            }
+        }
+
+        // Spatial self-attention at 32 px, 4 heads of 64 over 1024 tokens: 192 images (12
+        // frames of a batch of 16) and 12 (batch 1).
+        if wanted(OpsGroup::Attention) {
+            let (heads, len, dh) = (4, 1024, 64);
+            for bn in [192, 12] {
+                let q =
+                    Tensor::<B, 3>::random([bn, len, heads * dh], Distribution::Normal(0.0, 1.0), &device);
+                let flops = 4.0 * (bn * heads) as f64 * (len * len * dh) as f64;
+                for c in computes {
+                    let shape = format!("[{bn},{heads},{len},{dh}]");
+                    // A kernel chosen by MMSIM_ATTENTION (the patched GPU build) is only worth its
+                    // time if it computes the same attention.
+                    let run = |mode| attention(q.clone(), q.clone(), q.clone(), heads, c, mode);
+                    let gap = (run(AttentionMode::Module) - run(AttentionMode::Naive)).abs().max();
+                    let gap: f32 = gap.into_scalar().elem();
+                    tracing::info!(shape, compute = ?c, max_abs_difference = gap, "module against naive attention");
+                    for mode in [AttentionMode::Module, AttentionMode::Naive] {
+                        let ms = time::<B, _>(&device, r, || run(mode)).ms;
+                        push(
+                            "attention",
+                            shape.clone(),
+                            format!("{} {c:?}", attention_name(mode)),
+                            flops,
+                            ms,
+                        );
+                    }
+                }
+            }
+        }
+        rows
+    }
+}
+
+impl OpsBench {
+    /// The matrix product rows: a square product, the UNet's convolution products and their
+    /// weight gradients.
+    fn products<B: Backend>(
+        &self,
+        device: &B::Device,
+        push: &mut impl FnMut(&str, String, String, f64, f64),
+    ) {
+        let (r, device) = (self.repeats, device.clone());
+        let n = 4096;
+        let a = Tensor::<B, 2>::random([n, n], Distribution::Normal(0.0, 1.0), &device);
+        let b = Tensor::<B, 2>::random([n, n], Distribution::Normal(0.0, 1.0), &device);
+        for c in [Compute::F32, Compute::Bf16] {
+            let (a, b) = (c.cast(a.clone()), c.cast(b.clone()));
+            let ms = time::<B, _>(&device, r, || a.clone().matmul(b.clone())).ms;
+            push("matmul", format!("{n}x{n}x{n}"), format!("{c:?}"), 2.0 * (n as f64).powi(3), ms);
         }
 
         // The `paper` UNet's 3x3 convolution products at batch 1 (8 frames), bf16: the im2col
@@ -123,32 +182,6 @@ impl OnBackend for OpsBench {
                 push("conv weight gradient", format!("{m}x{p}x{n}"), variant, flops, ms);
             }
         }
-
-        if self.products_only {
-            return rows;
-        }
-        let bytes = 2.0 * (bn * ch * px * px * 4) as f64;
-        for mode in [NormMode::Matmul, NormMode::Reduce] {
-            let norm = GroupNorm::new(32, ch, &device).with_mode(mode);
-            // Reported as TB/s of f32 traffic (one read, one write), not FLOP/s.
-            let ms = time::<B, _>(&device, r, || norm.forward(x.clone())).ms;
-            push("group norm", format!("[{bn},{ch},{px},{px}]"), format!("{mode:?} f32 (TB/s)"), bytes, ms);
-        }
-
-        // Spatial self-attention at 32 px: 192 images, 4 heads of 64 over 1024 tokens.
-        let (heads, len, dh) = (4, 1024, 64);
-        let q = Tensor::<B, 3>::random([bn, len, heads * dh], Distribution::Normal(0.0, 1.0), &device);
-        let flops = 4.0 * (bn * heads) as f64 * (len * len * dh) as f64;
-        for c in computes {
-            let shape = format!("[{bn},{heads},{len},{dh}]");
-            for mode in [AttentionMode::Module, AttentionMode::Naive] {
-                let ms =
-                    time::<B, _>(&device, r, || attention(q.clone(), q.clone(), q.clone(), heads, c, mode))
-                        .ms;
-                push("attention", shape.clone(), format!("{} {c:?}", attention_name(mode)), flops, ms);
-            }
-        }
-        rows
     }
 }
 
