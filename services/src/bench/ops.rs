@@ -53,8 +53,65 @@ impl OnBackend for OpsBench {
         let computes = [Compute::F32, Compute::Bf16];
         let wanted = |group| self.only.is_none_or(|only| only == group);
 
+        // The matrix products: a square one, the UNet's convolution products and their weight
+        // gradients.
         if wanted(OpsGroup::Products) {
-            self.products::<B>(&device, &mut push);
+            let n = 4096;
+            let a = Tensor::<B, 2>::random([n, n], Distribution::Normal(0.0, 1.0), &device);
+            let b = Tensor::<B, 2>::random([n, n], Distribution::Normal(0.0, 1.0), &device);
+            for c in computes {
+                let (a, b) = (c.cast(a.clone()), c.cast(b.clone()));
+                let ms = time::<B, _>(&device, r, || a.clone().matmul(b.clone())).ms;
+                push("matmul", format!("{n}x{n}x{n}"), format!("{c:?}"), 2.0 * (n as f64).powi(3), ms);
+            }
+
+            // The `paper` UNet's 3x3 convolution products at batch 1 (8 frames), bf16: the im2col
+            // form `[O, 9C] @ [9C, N·H·W]` with its operands in each memory layout, and transposed
+            // (`[N·H·W, 9C] @ [9C, O]`), to find the layout burn's fixed matmul kernel runs fastest.
+            for (c, px) in [(128, 64), (256, 32), (384, 16), (512, 8)] {
+                let (m, k, n) = (c, 9 * c, 8 * px * px);
+                let flops = 2.0 * (m * k * n) as f64;
+                let rand = |d: [usize; 2]| {
+                    Compute::Bf16.cast(Tensor::<B, 2>::random(d, Distribution::Normal(0.0, 1.0), &device))
+                };
+                let (w, wt, x, xt) =
+                    (rand([m, k]), rand([k, m]).transpose(), rand([k, n]), rand([n, k]).transpose());
+                let shape = format!("{m}x{k}x{n}");
+                for (variant, lhs, rhs) in [
+                    ("W·X, both row-major", w.clone(), x.clone()),
+                    ("W·X, X column-major", w.clone(), xt.clone()),
+                    ("W·X, W column-major", wt.clone(), x.clone()),
+                    ("Xᵀ·Wᵀ, both row-major", xt.clone().transpose(), wt.clone().transpose()),
+                    ("Xᵀ·Wᵀ, Wᵀ column-major", xt.clone().transpose(), w.clone().transpose()),
+                ] {
+                    let ms = time::<B, _>(&device, r, || lhs.clone().matmul(rhs.clone())).ms;
+                    push("conv product", shape.clone(), format!("{variant}, Bf16"), flops, ms);
+                }
+            }
+
+            // Their weight gradients in a batch-2 training step (24 frames), `dY Xᵀ`, `[O, N·H·W] @
+            // [N·H·W, 9C]`: a product whose output is only the weight's size. As one product, and
+            // split over groups of frames and summed (split-K, `Kernels::split_k`), in the layouts
+            // the split convolution gives autodiff (`[G, O, P]`, `[G, 9C, P]`).
+            for (c, px) in [(128, 64), (256, 32), (384, 16), (512, 8)] {
+                let (m, n, p) = (c, 9 * c, 24 * px * px);
+                let flops = 2.0 * (m * n * p) as f64;
+                for frames in [24, 6, 2] {
+                    let g = 24 / frames;
+                    let rand = |d: [usize; 3]| {
+                        Compute::Bf16.cast(Tensor::<B, 3>::random(d, Distribution::Normal(0.0, 1.0), &device))
+                    };
+                    let (dy, cols) = (rand([g, m, p / g]), rand([g, n, p / g]));
+                    let ms =
+                        time::<B, _>(&device, r, || dy.clone().matmul(cols.clone().transpose()).sum_dim(0))
+                            .ms;
+                    let variant = match g {
+                        1 => "one product, Bf16".to_string(),
+                        _ => format!("{g} groups of {frames} frames, summed, Bf16"),
+                    };
+                    push("conv weight gradient", format!("{m}x{p}x{n}"), variant, flops, ms);
+                }
+            }
         }
         // 3x3 convolution and group norm, [192, 128, 32, 32] (12 frames of a batch of 16 at 32 px).
         if self.only.is_none() {
@@ -115,73 +172,6 @@ impl OnBackend for OpsBench {
             }
         }
         rows
-    }
-}
-
-impl OpsBench {
-    /// The matrix product rows: a square product, the UNet's convolution products and their
-    /// weight gradients.
-    fn products<B: Backend>(
-        &self,
-        device: &B::Device,
-        push: &mut impl FnMut(&str, String, String, f64, f64),
-    ) {
-        let (r, device) = (self.repeats, device.clone());
-        let n = 4096;
-        let a = Tensor::<B, 2>::random([n, n], Distribution::Normal(0.0, 1.0), &device);
-        let b = Tensor::<B, 2>::random([n, n], Distribution::Normal(0.0, 1.0), &device);
-        for c in [Compute::F32, Compute::Bf16] {
-            let (a, b) = (c.cast(a.clone()), c.cast(b.clone()));
-            let ms = time::<B, _>(&device, r, || a.clone().matmul(b.clone())).ms;
-            push("matmul", format!("{n}x{n}x{n}"), format!("{c:?}"), 2.0 * (n as f64).powi(3), ms);
-        }
-
-        // The `paper` UNet's 3x3 convolution products at batch 1 (8 frames), bf16: the im2col
-        // form `[O, 9C] @ [9C, N·H·W]` with its operands in each memory layout, and transposed
-        // (`[N·H·W, 9C] @ [9C, O]`), to find the layout burn's fixed matmul kernel runs fastest.
-        for (c, px) in [(128, 64), (256, 32), (384, 16), (512, 8)] {
-            let (m, k, n) = (c, 9 * c, 8 * px * px);
-            let flops = 2.0 * (m * k * n) as f64;
-            let rand = |d: [usize; 2]| {
-                Compute::Bf16.cast(Tensor::<B, 2>::random(d, Distribution::Normal(0.0, 1.0), &device))
-            };
-            let (w, wt, x, xt) =
-                (rand([m, k]), rand([k, m]).transpose(), rand([k, n]), rand([n, k]).transpose());
-            let shape = format!("{m}x{k}x{n}");
-            for (variant, lhs, rhs) in [
-                ("W·X, both row-major", w.clone(), x.clone()),
-                ("W·X, X column-major", w.clone(), xt.clone()),
-                ("W·X, W column-major", wt.clone(), x.clone()),
-                ("Xᵀ·Wᵀ, both row-major", xt.clone().transpose(), wt.clone().transpose()),
-                ("Xᵀ·Wᵀ, Wᵀ column-major", xt.clone().transpose(), w.clone().transpose()),
-            ] {
-                let ms = time::<B, _>(&device, r, || lhs.clone().matmul(rhs.clone())).ms;
-                push("conv product", shape.clone(), format!("{variant}, Bf16"), flops, ms);
-            }
-        }
-
-        // Their weight gradients in a batch-2 training step (24 frames), `dY Xᵀ`, `[O, N·H·W] @
-        // [N·H·W, 9C]`: a product whose output is only the weight's size. As one product, and
-        // split over groups of frames and summed (split-K, `Kernels::split_k`), in the layouts
-        // the split convolution gives autodiff (`[G, O, P]`, `[G, 9C, P]`).
-        for (c, px) in [(128, 64), (256, 32), (384, 16), (512, 8)] {
-            let (m, n, p) = (c, 9 * c, 24 * px * px);
-            let flops = 2.0 * (m * n * p) as f64;
-            for frames in [24, 6, 2] {
-                let g = 24 / frames;
-                let rand = |d: [usize; 3]| {
-                    Compute::Bf16.cast(Tensor::<B, 3>::random(d, Distribution::Normal(0.0, 1.0), &device))
-                };
-                let (dy, cols) = (rand([g, m, p / g]), rand([g, n, p / g]));
-                let ms =
-                    time::<B, _>(&device, r, || dy.clone().matmul(cols.clone().transpose()).sum_dim(0)).ms;
-                let variant = match g {
-                    1 => "one product, Bf16".to_string(),
-                    _ => format!("{g} groups of {frames} frames, summed, Bf16"),
-                };
-                push("conv weight gradient", format!("{m}x{p}x{n}"), variant, flops, ms);
-            }
-        }
     }
 }
 
