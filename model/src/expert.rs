@@ -180,6 +180,8 @@ pub enum Encoder<B: Backend> {
     Text(Param<Tensor<B, 2>>),
 }
 
+// One decoder per encoder service, so the size of the tactile variant costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Module, Debug)]
 pub enum Decoder<B: Backend> {
     Mlp(Mlp<B>),

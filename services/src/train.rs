@@ -194,7 +194,7 @@ impl OnAutodiffDevices for TrainJob {
 /// The trainer, or its replicas on several devices; it derefs to the lead replica, whose
 /// model is validated, sampled and saved (all replicas hold the same weights).
 enum Engine<B: AutodiffBackend> {
-    One(Trainer<B>),
+    One(Box<Trainer<B>>),
     Many(DataParallel<B>),
 }
 
@@ -320,7 +320,7 @@ fn train<B: AutodiffBackend>(job: TrainJob, devices: Vec<B::Device>) -> Result<V
             .map_err(|e| anyhow::anyhow!("cannot set up the devices' collective: {e:?}"))?;
         Engine::Many(p)
     } else {
-        Engine::One(Trainer::<B>::new(sim, job.file.optim.clone(), job.file.seed))
+        Engine::One(Box::new(Trainer::<B>::new(sim, job.file.optim.clone(), job.file.seed)))
     };
     let csv_path = job.out.join("loss.csv");
     if resuming {
