@@ -9,6 +9,7 @@
 #        AUTOTUNE= (CubeCL's autotune level, for a cuda-autotune build), MMSIM_FUSED_MATMUL= the
 #        fused matrix products' kernel (see `products`), SELECTORS= those `products` compares,
 #        MMSIM_ATTENTION= the attention kernel (see `attention`), ATTENTIONS= those `attention` compares
+#        (`pick` sets the two kernels to the fastest the steps before it measured)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 # The device tool brings back at most 8 files from $OUT: everything is written to $W and packed
@@ -103,6 +104,10 @@ for what in "$@"; do
       for att in ${ATTENTIONS:-fallback unit blackbox_accelerated_2_planes_p_1-1 blackbox_accelerated_4_planes_p_1-1 blackbox_accelerated_8_planes_p_1-1}; do
         step $att-attention ${LIMIT:-60} env MMSIM_ATTENTION=$att $B bench ops --device cuda --json --repeats 10 --only attention
       done ;;
+    pick) # the fastest attention and fused-matmul kernels of the `attention` and `products` steps
+      # before it become MMSIM_ATTENTION and MMSIM_FUSED_MATMUL for the steps after it (an
+      # attention whose largest difference from the naive one exceeds 0.05 is not picked)
+      python3 bench/pick_kernels.py "$W" > $W/pick.env; cat $W/pick.env; set -a; source $W/pick.env; set +a ;;
     torch-profile) step torch-paper-profile 60 python3 bench/unet_torch.py model/presets/paper.json --profile ;;
     torch-train) step torch-paper-train 120 python3 bench/unet_torch.py model/presets/paper.json --flops "$FLOPS" --batch 1 --clip-steps 0 --train-batch 18 --repeats 6 ;;
     torch-quick) step torch-paper-quick 70 python3 bench/unet_torch.py model/presets/paper.json --flops "$FLOPS" --clip-steps 20 --train-batch 0 --repeats 5 ;;
