@@ -159,24 +159,14 @@ struct BarePublisher {
 
 impl BarePublisher {
     fn open(node: &iceoryx2::node::Node<Ipc>) -> Result<Self> {
-        let e = |e: &dyn std::fmt::Debug| anyhow::anyhow!("bare iceoryx2: {e:?}");
-        let name = ServiceName::new(BARE).map_err(|x| e(&x))?;
-        let pubsub = node
-            .service_builder(&name)
-            .publish_subscribe::<[u8]>()
-            .user_header::<BareHeader>()
-            .enable_safe_overflow(false)
-            .subscriber_max_buffer_size(8)
-            .open_or_create()
-            .map_err(|x| e(&x))?;
+        let (pubsub, event) = bare_services(node)?;
         let port = pubsub
             .publisher_builder()
             .initial_max_slice_len(*SIZES.last().unwrap())
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
             .create()
-            .map_err(|x| e(&x))?;
-        let event = node.service_builder(&name).event().open_or_create().map_err(|x| e(&x))?;
-        let notifier = event.notifier_builder().create().map_err(|x| e(&x))?;
+            .map_err(|x| bare_error(&x))?;
+        let notifier = event.notifier_builder().create().map_err(|x| bare_error(&x))?;
         Ok(Self { port, notifier })
     }
 
@@ -317,11 +307,16 @@ fn measure(
     Ok(rows)
 }
 
-/// The receiving side of the bare iceoryx2 baseline.
-fn bare_peer(node: &iceoryx2::node::Node<Ipc>, replies: &mut TensorPublisher<u8>) -> Result<()> {
-    use iceoryx2::port::update_connections::UpdateConnections;
-    let e = |e: &dyn std::fmt::Debug| anyhow::anyhow!("bare iceoryx2: {e:?}");
-    let name = ServiceName::new(BARE).map_err(|x| e(&x))?;
+fn bare_error(e: &dyn std::fmt::Debug) -> anyhow::Error {
+    anyhow::anyhow!("bare iceoryx2: {e:?}")
+}
+
+type BarePubSub = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], BareHeader>;
+type BareEvent = iceoryx2::service::port_factory::event::PortFactory<Ipc>;
+
+/// The bare baseline's publish-subscribe service and its event service, opened or created.
+fn bare_services(node: &iceoryx2::node::Node<Ipc>) -> Result<(BarePubSub, BareEvent)> {
+    let name = ServiceName::new(BARE).map_err(|x| bare_error(&x))?;
     let pubsub = node
         .service_builder(&name)
         .publish_subscribe::<[u8]>()
@@ -329,9 +324,17 @@ fn bare_peer(node: &iceoryx2::node::Node<Ipc>, replies: &mut TensorPublisher<u8>
         .enable_safe_overflow(false)
         .subscriber_max_buffer_size(8)
         .open_or_create()
-        .map_err(|x| e(&x))?;
+        .map_err(|x| bare_error(&x))?;
+    let event = node.service_builder(&name).event().open_or_create().map_err(|x| bare_error(&x))?;
+    Ok((pubsub, event))
+}
+
+/// The receiving side of the bare iceoryx2 baseline.
+fn bare_peer(node: &iceoryx2::node::Node<Ipc>, replies: &mut TensorPublisher<u8>) -> Result<()> {
+    use iceoryx2::port::update_connections::UpdateConnections;
+    let e = bare_error;
+    let (pubsub, event) = bare_services(node)?;
     let sub = pubsub.subscriber_builder().create().map_err(|x| e(&x))?;
-    let event = node.service_builder(&name).event().open_or_create().map_err(|x| e(&x))?;
     let listener = event.listener_builder().create().map_err(|x| e(&x))?;
     sub.update_connections().map_err(|x| e(&x))?;
     let reply = |replies: &mut TensorPublisher<u8>, r: &PeerReport| -> Result<()> {
