@@ -4,6 +4,8 @@ use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
+use shared_types::pipeline::ServiceKind;
+
 use crate::backend::Checkpointing;
 
 /// mmsim: a multisensory action-conditioned video world simulator.
@@ -141,8 +143,8 @@ pub struct DoctorArgs {
 #[derive(Debug, Args)]
 pub struct ServiceArgs {
     /// What the service does
-    #[arg(value_enum)]
-    pub kind: ServiceKindArg,
+    #[arg(value_parser = service_kind())]
+    pub kind: ServiceKind,
     /// The run directory the supervisor prepared
     #[arg(long)]
     pub run_dir: PathBuf,
@@ -154,17 +156,11 @@ pub struct ServiceArgs {
     pub instance: Option<String>,
 }
 
-#[derive(Debug, Clone, Copy, ValueEnum)]
-pub enum ServiceKindArg {
-    Ingest,
-    Encoder,
-    Fusion,
-    Sampler,
-    Scorer,
-    Recorder,
-    PatternSource,
-    Relay,
-    PatternSink,
+/// Parses a service kind by the names `pipeline.toml` gives it.
+fn service_kind() -> impl clap::builder::TypedValueParser<Value = ServiceKind> {
+    use clap::builder::TypedValueParser;
+    clap::builder::PossibleValuesParser::new(ServiceKind::ALL.map(ServiceKind::name))
+        .map(|name| ServiceKind::from_name(&name).expect("one of the possible values"))
 }
 
 /// A group of `bench ops` rows, to time one kind of kernel alone.

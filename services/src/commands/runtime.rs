@@ -9,9 +9,7 @@ use iceoryx2::prelude::*;
 use shared_types::pipeline::{Pipeline, ServiceKind};
 use shared_types::topic;
 
-use crate::cli::{
-    EvalArgs, ReplayArgs, RunSelect, ServiceArgs, ServiceKindArg, StopArgs, SwapArgs, TopArgs, UpArgs,
-};
+use crate::cli::{EvalArgs, ReplayArgs, RunSelect, ServiceArgs, StopArgs, SwapArgs, TopArgs, UpArgs};
 use crate::plan::TopicPlan;
 use crate::run_dir::{self, RunDir, STATE_FILE};
 use crate::service::{self, Context, Ipc, ServiceStats};
@@ -244,7 +242,7 @@ pub fn service(args: ServiceArgs) -> Result<ExitCode> {
     let run = RunDir::open(&args.run_dir)?;
     let instance = args.instance.clone().unwrap_or_else(|| args.name.clone());
     let ctx = Context::load(run, &args.name, &instance)?;
-    let expected = kind_of(args.kind);
+    let expected = args.kind;
     if ctx.config.kind != expected {
         bail!("service `{}` is a {} in the pipeline, not a {}", args.name, ctx.config.kind, expected);
     }
@@ -266,19 +264,5 @@ pub fn service(args: ServiceArgs) -> Result<ExitCode> {
             Ok(ExitCode::from(service::EXIT_BAD_INPUT))
         }
         Err(e) => Err(e.into()),
-    }
-}
-
-fn kind_of(k: ServiceKindArg) -> ServiceKind {
-    match k {
-        ServiceKindArg::Ingest => ServiceKind::Ingest,
-        ServiceKindArg::Encoder => ServiceKind::Encoder,
-        ServiceKindArg::Fusion => ServiceKind::Fusion,
-        ServiceKindArg::Sampler => ServiceKind::Sampler,
-        ServiceKindArg::Scorer => ServiceKind::Scorer,
-        ServiceKindArg::Recorder => ServiceKind::Recorder,
-        ServiceKindArg::PatternSource => ServiceKind::PatternSource,
-        ServiceKindArg::Relay => ServiceKind::Relay,
-        ServiceKindArg::PatternSink => ServiceKind::PatternSink,
     }
 }
