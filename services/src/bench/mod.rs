@@ -16,13 +16,9 @@ use crate::backend::{
     Checkpointing, DeviceSpec, dispatch, dispatch_autodiff, fast_settings, training_settings,
 };
 use crate::cli::{BenchModelArgs, BenchOpsArgs};
+use crate::service::quantile;
 use ::model::layers::Kernels;
 use host_profile::HostProfiler;
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
-}
 
 /// Median wall milliseconds of a call, and of its host part.
 #[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize)]
@@ -70,7 +66,7 @@ fn time_profiled<B: Backend, T>(
         Some((profiler, name)) => profiler.profile(name, timed)?,
         None => timed(),
     };
-    Ok(Timing { ms: median(ms), host_ms: median(host_ms) })
+    Ok(Timing { ms: quantile(ms, 0.5), host_ms: quantile(host_ms, 0.5) })
 }
 
 pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {

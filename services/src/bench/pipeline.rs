@@ -18,6 +18,7 @@ use shared_types::pipeline::{self, Pipeline, ServiceKind};
 use crate::backend::Cpu;
 use crate::cli::BenchPipelineArgs;
 use crate::commands::runtime::run_pipeline;
+use crate::service::quantile;
 use crate::service::scorer::{Latency, ScoresFile};
 
 /// One line of the report.
@@ -80,8 +81,8 @@ pub fn run(args: BenchPipelineArgs) -> Result<ExitCode> {
             rows.push(Row {
                 preset: preset.clone(),
                 stage: stage.into(),
-                p50_ms: quantile(&v, 0.5),
-                p99_ms: quantile(&v, 0.99),
+                p50_ms: quantile(v.iter().copied(), 0.5),
+                p99_ms: quantile(v.iter().copied(), 0.99),
                 clips: v.len(),
             })
         };
@@ -158,27 +159,4 @@ fn latencies(p: Pipeline) -> Result<Vec<Latency>> {
     let mut clips = scores.clips;
     clips.sort_by_key(|c| c.scores.clip_id);
     Ok(clips.into_iter().map(|c| c.latency).collect())
-}
-
-/// The `q` quantile by linear interpolation between order statistics.
-fn quantile(v: &[f64], q: f64) -> f64 {
-    let mut v = v.to_vec();
-    v.sort_by(f64::total_cmp);
-    let x = q * (v.len() - 1) as f64;
-    let (lo, hi) = (x.floor() as usize, x.ceil() as usize);
-    v[lo] + (v[hi] - v[lo]) * (x - lo as f64)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::quantile;
-
-    #[test]
-    fn quantiles_interpolate_between_order_statistics() {
-        let v = [4.0, 1.0, 3.0, 2.0, 5.0];
-        assert_eq!(quantile(&v, 0.5), 3.0);
-        assert_eq!(quantile(&v, 0.0), 1.0);
-        assert_eq!(quantile(&v, 1.0), 5.0);
-        assert!((quantile(&v, 0.99) - 4.96).abs() < 1e-12);
-    }
 }

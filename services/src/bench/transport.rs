@@ -19,7 +19,7 @@ use shared_types::{DType, TensorHeader};
 use crate::cli::{BenchTransportArgs, TransportPeerArgs};
 use crate::plan::{TopicPlan, TopicSpec};
 use crate::run_dir::{PLAN_FILE, RunDir};
-use crate::service::{Ipc, percentile};
+use crate::service::{Ipc, quantile};
 use crate::transport::{TensorPublisher, TensorSubscriber, now_ns};
 
 const SIZES: [usize; 4] = [1 << 10, 64 << 10, 1 << 20, 4 << 20];
@@ -188,9 +188,7 @@ fn summarize(
     thr: &PeerReport,
     first_send: u64,
 ) -> Row {
-    let mut hops = lat.hops_ns.clone();
-    hops.sort_unstable();
-    let us = |q| percentile(&hops, q) as f64 / 1e3;
+    let us = |q| quantile(lat.hops_ns.iter().map(|&ns| ns as f64 / 1e3), q);
     let secs = (thr.last_ns.saturating_sub(first_send)) as f64 / 1e9;
     Row {
         transport: transport.into(),
