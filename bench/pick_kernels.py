@@ -2,18 +2,17 @@
 
     usage: python3 bench/pick_kernels.py WORKDIR > pick.env
 
-Reads the `attention` step's `KERNEL-attention.json` and `.log` files and the `products` step's
+Reads the `attention` step's `KERNEL-attention.json` and the `products` step's
 `KERNEL-products.json` from WORKDIR. A kernel's score is the sum of its rows' milliseconds (for
 attention, the `burn` rows: the naive ones are the control). An attention kernel whose largest
-difference from the naive attention (logged by `bench ops`) exceeds its precision's tolerance,
-or is not a number, is left out: fast and wrong does not count. (The rows attend q = k = v drawn
+difference from the naive attention (a row's `max_abs_difference`) exceeds its precision's
+tolerance, or is missing or not a number, is left out: fast and wrong does not count. (The rows attend q = k = v drawn
 from N(0, 1), so each output is near its own value, a few units: bf16 holds 2-3 digits of it.) Prints one comment line a kernel, then the
 winners; prints nothing for a step that left no rows.
 """
 
 import json
 import pathlib
-import re
 import sys
 
 TOLERANCE = {"F32": 0.02, "Bf16": 0.1}
@@ -28,26 +27,20 @@ def rows(path):
     return [json.loads(line) for line in text.splitlines() if line.startswith("{")]
 
 
-def gaps(log):
-    """The largest differences from the naive attention that `bench ops` logged."""
-    if not log.exists():
-        return []
-    found = re.findall(r"compute=(\w+) max_abs_difference=(\S+)", log.read_text())
-    return [(c, float(g)) for c, g in found]
-
-
 def pick(work, step, variable, keep):
     scores = {}
     for f in sorted(work.glob(f"*-{step}.json")):
         kernel = f.name[: -len(f"-{step}.json")]
-        ms = [r["ms"] for r in rows(f) if keep(r)]
+        kept = [r for r in rows(f) if keep(r)]
+        ms = [r["ms"] for r in kept]
         if not ms:
             continue
         note = ""
         if step == "attention":
-            g = gaps(f.with_suffix(".log"))
-            note = ", largest difference from naive " + ", ".join(f"{x:.3g} ({c})" for c, x in g)
-            if not g or not all(x <= TOLERANCE.get(c, 0.0) for c, x in g):
+            # The precision is the variant's last word (`burn Bf16`).
+            g = [(r["variant"].split()[-1], r.get("max_abs_difference")) for r in kept]
+            note = ", largest difference from naive " + ", ".join(f"{x} ({c})" for c, x in g)
+            if not all(x is not None and x <= TOLERANCE.get(c, 0.0) for c, x in g):
                 print(f"# {kernel}: {sum(ms):.3f} ms over {len(ms)} rows{note}: left out")
                 continue
         scores[kernel] = sum(ms)

@@ -46,3 +46,45 @@ fn a_split_k_flag_reaches_the_training_step() {
     }
     assert!(column(&[], "split_k").iter().all(|(_, k)| k == "0"), "the CPU does not split");
 }
+
+/// `scripts/gpu-bench.sh pick` takes the fastest kernels of a call's sweeps from `bench ops`
+/// rows as this crate writes them, and leaves out an attention that is fast and wrong.
+#[test]
+fn the_kernel_pick_takes_the_fastest_attention_that_agrees_with_the_naive_one() {
+    use services::bench::ops::Row;
+    let s = Scratch::new();
+    let row = |op: &str, variant: &str, ms: f64, gap: Option<f64>| Row {
+        op: op.into(),
+        shape: "[12,4,1024,64]".into(),
+        variant: variant.into(),
+        ms,
+        tflops: 1.0,
+        max_abs_difference: gap,
+    };
+    let attention = |kernel: &str, ms: f64, f32_gap: Option<f64>, bf16_gap: f64| {
+        let rows = [
+            row("attention", "burn F32", ms, f32_gap),
+            row("attention", "naive F32", 1.0, None),
+            row("attention", "burn Bf16", ms, Some(bf16_gap)),
+            row("attention", "naive Bf16", 1.0, None),
+        ];
+        s.write(&format!("{kernel}-attention.json"), &serde_json::to_string_pretty(&rows).unwrap());
+    };
+    attention("fallback", 14.0, Some(0.001), 0.03);
+    attention("unit", 6.0, Some(0.002), 0.05);
+    // Fastest, but its f32 rows compute something else; the next has no difference at all (NaN
+    // is written as null).
+    attention("blackbox_accelerated_4_planes_p_1-1", 1.0, Some(0.4), 0.05);
+    attention("blackbox_accelerated_8_planes_p_1-1", 0.5, None, 0.05);
+    for (kernel, ms) in [("fused_simple_Cmma", 3.0), ("fused_simple_Mma", 2.0)] {
+        let rows = [row("matmul", "Bf16", ms, None)];
+        s.write(&format!("{kernel}-products.json"), &serde_json::to_string_pretty(&rows).unwrap());
+    }
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../bench/pick_kernels.py");
+    let out = std::process::Command::new("python3").arg(script).arg(s.path("")).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
+    let picks: Vec<&str> = text.lines().filter(|l| !l.starts_with('#')).collect();
+    assert_eq!(picks, ["MMSIM_ATTENTION=unit", "MMSIM_FUSED_MATMUL=fused_simple_Mma"], "{text}");
+    assert_eq!(text.matches(": left out").count(), 2, "{text}");
+}

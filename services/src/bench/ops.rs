@@ -25,13 +25,17 @@ pub struct Row {
     /// Median wall time of one call, warm.
     pub ms: f64,
     pub tflops: f64,
+    /// For an attention computed by `module::attention`: its largest absolute difference from
+    /// the naive attention on the same input, so that a kernel that is fast and wrong shows.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_abs_difference: Option<f64>,
 }
 
 impl Row {
     /// A measurement of `work` (FLOPs, or bytes for the TB/s rows) in `ms`, logged as it is made.
     fn new(op: &str, shape: String, variant: String, work: f64, ms: f64) -> Self {
         tracing::info!(op, shape, variant, ms, "measured");
-        Self { op: op.into(), shape, variant, ms, tflops: work / (ms / 1e3) / 1e12 }
+        Self { op: op.into(), shape, variant, ms, tflops: work / (ms / 1e3) / 1e12, max_abs_difference: None }
     }
 }
 
@@ -157,16 +161,15 @@ impl OnBackend for OpsBench {
                     let run = |mode| attention(q.clone(), q.clone(), q.clone(), heads, c, mode);
                     let gap = (run(AttentionMode::Module) - run(AttentionMode::Naive)).abs().max();
                     let gap: f32 = gap.into_scalar().elem();
-                    tracing::info!(shape, compute = ?c, max_abs_difference = gap, "module against naive attention");
                     for mode in [AttentionMode::Module, AttentionMode::Naive] {
                         let ms = time::<B, _>(&device, r, || run(mode)).ms;
-                        push(
-                            "attention",
-                            shape.clone(),
-                            format!("{} {c:?}", attention_name(mode)),
-                            flops,
-                            ms,
-                        );
+                        let variant = format!("{} {c:?}", attention_name(mode));
+                        let mut row = Row::new("attention", shape.clone(), variant, flops, ms);
+                        if mode == AttentionMode::Module {
+                            tracing::info!(shape, compute = ?c, max_abs_difference = gap, "module against naive attention");
+                            row.max_abs_difference = Some(gap as f64);
+                        }
+                        rows.push(row);
                     }
                 }
             }
