@@ -6,9 +6,10 @@ Reads the `attention` step's `KERNEL-attention.json` and the `products` step's
 `KERNEL-products.json` from WORKDIR. A kernel's score is the sum of its rows' milliseconds (for
 attention, the `burn` rows: the naive ones are the control). An attention kernel whose largest
 difference from the naive attention (a row's `max_abs_difference`) exceeds its precision's
-tolerance, or is missing or not a number, is left out: fast and wrong does not count. (The rows attend q = k = v drawn
-from N(0, 1), so each output is near its own value, a few units: bf16 holds 2-3 digits of it.) Prints one comment line a kernel, then the
-winners; prints nothing for a step that left no rows.
+tolerance, or is missing or not a number, is left out: fast and wrong does not count. (The
+rows attend q = k = v drawn from N(0, 1), so each output is near its own value, a few units:
+bf16 holds 2-3 digits of it.) Prints one comment line a kernel, then the winners; prints
+nothing for a step that left no rows.
 """
 
 import json
@@ -19,12 +20,9 @@ TOLERANCE = {"F32": 0.02, "Bf16": 0.1}
 
 
 def rows(path):
+    """`bench ops --json`'s array of rows; none where the step left no output."""
     text = path.read_text().strip()
-    if not text:
-        return []
-    if text.startswith("["):
-        return json.loads(text)
-    return [json.loads(line) for line in text.splitlines() if line.startswith("{")]
+    return json.loads(text) if text else []
 
 
 def pick(work, step, variable, keep):

@@ -106,7 +106,7 @@ for what in "$@"; do
       done ;;
     pick) # the fastest attention and fused-matmul kernels of the `attention` and `products` steps
       # before it become MMSIM_ATTENTION and MMSIM_FUSED_MATMUL for the steps after it (an
-      # attention whose largest difference from the naive one exceeds 0.05 is not picked)
+      # attention farther from the naive one than its precision allows is not picked)
       python3 bench/pick_kernels.py "$W" > $W/pick.env; cat $W/pick.env; set -a; source $W/pick.env; set +a ;;
     torch-profile) step torch-paper-profile 60 python3 bench/unet_torch.py model/presets/paper.json --profile ;;
     torch-train) step torch-paper-train 120 python3 bench/unet_torch.py model/presets/paper.json --flops "$FLOPS" --batch 1 --clip-steps 0 --train-batch 18 --repeats 6 ;;

@@ -16,7 +16,7 @@ use crate::backend::{
     Checkpointing, DeviceSpec, dispatch, dispatch_autodiff, fast_settings, training_settings,
 };
 use crate::cli::{BenchModelArgs, BenchOpsArgs};
-use crate::service::quantile;
+use crate::service::quantiles;
 use ::model::layers::Kernels;
 use host_profile::HostProfiler;
 
@@ -66,7 +66,8 @@ fn time_profiled<B: Backend, T>(
         Some((profiler, name)) => profiler.profile(name, timed)?,
         None => timed(),
     };
-    Ok(Timing { ms: quantile(ms, 0.5), host_ms: quantile(host_ms, 0.5) })
+    let ([ms], [host_ms]) = (quantiles(ms, [0.5]), quantiles(host_ms, [0.5]));
+    Ok(Timing { ms, host_ms })
 }
 
 pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {

@@ -18,7 +18,7 @@ use shared_types::pipeline::{self, Pipeline, ServiceKind};
 use crate::backend::Cpu;
 use crate::cli::BenchPipelineArgs;
 use crate::commands::runtime::run_pipeline;
-use crate::service::quantile;
+use crate::service::quantiles;
 use crate::service::scorer::{Latency, ScoresFile};
 
 /// One line of the report.
@@ -78,13 +78,9 @@ pub fn run(args: BenchPipelineArgs) -> Result<ExitCode> {
         let mut stages: Vec<String> = clips[0].stages_ms.keys().cloned().collect();
         stages.sort_by_key(|s| ["ingest", "encoder", "fusion", "sampler"].iter().position(|x| x == s));
         let mut push = |stage: &str, v: Vec<f64>| {
-            rows.push(Row {
-                preset: preset.clone(),
-                stage: stage.into(),
-                p50_ms: quantile(v.iter().copied(), 0.5),
-                p99_ms: quantile(v.iter().copied(), 0.99),
-                clips: v.len(),
-            })
+            let clips = v.len();
+            let [p50_ms, p99_ms] = quantiles(v, [0.5, 0.99]);
+            rows.push(Row { preset: preset.clone(), stage: stage.into(), p50_ms, p99_ms, clips })
         };
         for st in &stages {
             push(st, clips.iter().map(|l| l.stages_ms.get(st).copied().unwrap_or(0.0)).collect());

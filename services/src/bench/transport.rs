@@ -19,7 +19,7 @@ use shared_types::{DType, TensorHeader};
 use crate::cli::{BenchTransportArgs, TransportPeerArgs};
 use crate::plan::{TopicPlan, TopicSpec};
 use crate::run_dir::{PLAN_FILE, RunDir};
-use crate::service::{Ipc, quantile};
+use crate::service::{Ipc, quantiles};
 use crate::transport::{TensorPublisher, TensorSubscriber, now_ns};
 
 const SIZES: [usize; 4] = [1 << 10, 64 << 10, 1 << 20, 4 << 20];
@@ -188,15 +188,16 @@ fn summarize(
     thr: &PeerReport,
     first_send: u64,
 ) -> Row {
-    let us = |q| quantile(lat.hops_ns.iter().map(|&ns| ns as f64 / 1e3), q);
+    let [p50_us, p99_us, p999_us] =
+        quantiles(lat.hops_ns.iter().map(|&ns| ns as f64 / 1e3), [0.5, 0.99, 0.999]);
     let secs = (thr.last_ns.saturating_sub(first_send)) as f64 / 1e9;
     Row {
         transport: transport.into(),
         receive: receive.into(),
         bytes,
-        p50_us: us(0.5),
-        p99_us: us(0.99),
-        p999_us: us(0.999),
+        p50_us,
+        p99_us,
+        p999_us,
         msgs_per_s: if secs > 0.0 { thr.count as f64 / secs } else { 0.0 },
     }
 }

@@ -225,7 +225,8 @@ impl Inputs {
             .borrow()
             .iter()
             .map(|s| {
-                let hops = || s.recent.iter().map(|(_, h)| *h as f64 / 1e3);
+                let [hop_p50_us, hop_p99_us] =
+                    quantiles(s.recent.iter().map(|(_, h)| *h as f64 / 1e3), [0.5, 0.99]);
                 let horizon = Duration::from_secs(5);
                 let now = Instant::now();
                 let recent = s.recent.iter().filter(|(t, _)| now - *t <= horizon).count();
@@ -233,25 +234,27 @@ impl Inputs {
                     topic: s.topic.clone(),
                     count: s.count,
                     rate_hz: recent as f64 / horizon.as_secs_f64(),
-                    hop_p50_us: quantile(hops(), 0.50),
-                    hop_p99_us: quantile(hops(), 0.99),
+                    hop_p50_us,
+                    hop_p99_us,
                 }
             })
             .collect()
     }
 }
 
-/// The `q` quantile of `values` by linear interpolation between order statistics; 0 for none
-/// (a topic that has carried nothing yet shows no latency).
-pub fn quantile(values: impl IntoIterator<Item = f64>, q: f64) -> f64 {
+/// The quantiles `qs` of `values` (sorted once) by linear interpolation between order
+/// statistics; 0 for none (a topic that has carried nothing yet shows no latency).
+pub fn quantiles<const N: usize>(values: impl IntoIterator<Item = f64>, qs: [f64; N]) -> [f64; N] {
     let mut v: Vec<f64> = values.into_iter().collect();
-    if v.is_empty() {
-        return 0.0;
-    }
     v.sort_by(f64::total_cmp);
-    let x = q * (v.len() - 1) as f64;
-    let (lo, hi) = (x.floor() as usize, x.ceil() as usize);
-    v[lo] + (v[hi] - v[lo]) * (x - lo as f64)
+    qs.map(|q| {
+        if v.is_empty() {
+            return 0.0;
+        }
+        let x = q * (v.len() - 1) as f64;
+        let (lo, hi) = (x.floor() as usize, x.ceil() as usize);
+        v[lo] + (v[hi] - v[lo]) * (x - lo as f64)
+    })
 }
 
 /// Statistics of one input topic, as a service reports them.
@@ -352,7 +355,8 @@ impl Outputs {
     }
 
     fn publish_stats(&mut self, inputs: &Inputs) -> Result<(), ServiceError> {
-        let stage = || self.stage_ns.iter().map(|&ns| ns as f64 / 1e6);
+        let [stage_p50_ms, stage_p99_ms] =
+            quantiles(self.stage_ns.iter().map(|&ns| ns as f64 / 1e6), [0.5, 0.99]);
         let doc = ServiceStats {
             service: self.service.clone(),
             instance: self.instance.clone(),
@@ -364,8 +368,8 @@ impl Outputs {
                 .iter()
                 .flat_map(|p| p.skips().iter().map(|(sub, n)| (p.topic().to_string(), sub.clone(), *n)))
                 .collect(),
-            stage_p50_ms: quantile(stage(), 0.5),
-            stage_p99_ms: quantile(stage(), 0.99),
+            stage_p50_ms,
+            stage_p99_ms,
         };
         let bytes = serde_json::to_vec(&doc).expect("serializable");
         let header = TensorHeader::new(0, shared_types::DType::U8, &[bytes.len()]);
@@ -492,19 +496,17 @@ pub fn serve(inputs: &Inputs, outputs: &mut Outputs, handler: &mut impl Handler)
 mod tests {
     use super::*;
     use crate::run_dir::{PIPELINE_FILE, PLAN_FILE};
+    use iceoryx2::port::update_connections::UpdateConnections;
+    use shared_types::DType;
 
     #[test]
     fn quantiles_interpolate_between_order_statistics() {
-        let v = [4.0, 1.0, 3.0, 2.0, 5.0];
-        assert_eq!(quantile(v, 0.5), 3.0);
-        assert_eq!(quantile(v, 0.0), 1.0);
-        assert_eq!(quantile(v, 1.0), 5.0);
-        assert!((quantile(v, 0.99) - 4.96).abs() < 1e-12);
-        assert_eq!(quantile([2.0, 1.0], 0.5), 1.5);
-        assert_eq!(quantile([], 0.99), 0.0);
+        let [p50, p0, p100, p99] = quantiles([4.0, 1.0, 3.0, 2.0, 5.0], [0.5, 0.0, 1.0, 0.99]);
+        assert_eq!((p50, p0, p100), (3.0, 1.0, 5.0));
+        assert!((p99 - 4.96).abs() < 1e-12);
+        assert_eq!(quantiles([2.0, 1.0], [0.5]), [1.5]);
+        assert_eq!(quantiles([], [0.5, 0.99]), [0.0, 0.0]);
     }
-    use iceoryx2::port::update_connections::UpdateConnections;
-    use shared_types::DType;
 
     /// Takes in `test/a` until it has three samples, or gives up at `until`.
     struct Counter {
