@@ -354,6 +354,47 @@ fn a_restarted_ingest_goes_on_where_it_stopped() {
     assert_eq!(scored_ids(&scores(&s)), unique, "each clip scored once");
 }
 
+/// The scorer SIGKILLed mid-stream is restarted and keeps the clips its predecessor scored
+/// (from `scores.jsonl`); the clips that passed while it was down are named, not dropped
+/// silently.
+#[test]
+fn a_restarted_scorer_keeps_what_it_had_scored() {
+    let f = fixture();
+    let s = Scratch::new();
+    let p = s.write("pipeline.toml", &pipeline(f, "1.0", "on-failure", ""));
+    let mut up = s.up(&p, &["--clips", "12"]);
+    let state = s.wait_state(Duration::from_secs(120), |st| predicted_count(st) >= 3);
+    signal(pid_of(&state, "scorer").unwrap(), Signal::SIGKILL);
+    let before: Vec<u64> = std::fs::read_to_string(s.run_dir().join("scores.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<Value>(l).unwrap()["clip_id"].as_u64().unwrap())
+        .collect();
+    assert!(!before.is_empty(), "the scorer journals each clip as it scores it");
+    let status = wait_child(&mut up, Duration::from_secs(180), || s.up_log());
+    assert!(status.success(), "{}", s.up_log());
+    assert_eq!(service(&s.state().unwrap(), "scorer")["restarts"], 1);
+    let log = std::fs::read_to_string(s.run_dir().join("logs/scorer@1.log")).unwrap();
+    assert!(log.contains("keeping them"), "{log}");
+    let sc = scores(&s);
+    let scored = scored_ids(&sc);
+    let mut unique = scored.clone();
+    unique.dedup();
+    assert_eq!(scored, unique, "no clip scored twice");
+    assert!(before.iter().all(|c| scored.contains(c)), "{before:?} were scored before the kill: {scored:?}");
+    let ids = ingested(&s);
+    assert_eq!(scored.last(), ids.iter().max(), "the replacement scores the clips after the kill");
+    // Every clip ingest streamed is scored or named as lost.
+    let notes = sc["summary"]["notes"].to_string();
+    let lost: Vec<u64> = ids.into_iter().filter(|c| !scored.contains(c)).collect();
+    if lost.is_empty() {
+        assert!(!notes.contains("never reached the scorer"), "{notes}");
+    } else {
+        let named = lost.iter().map(u64::to_string).collect::<Vec<_>>().join(", ");
+        assert!(notes.contains(&format!("are not scored: {named}")), "{lost:?} lost but the notes say {notes}");
+    }
+}
+
 /// The scorer's count of predicted clips in a `state.json`.
 fn predicted_count(state: &Value) -> u64 {
     state["stats"]

@@ -122,6 +122,52 @@ impl RunDir {
     pub fn plan(&self) -> Result<TopicPlan, RunDirError> {
         self.read_json(PLAN_FILE)
     }
+
+    /// Opens the run's journal `name` for appending, with the lines an earlier process of this
+    /// run wrote to it (none for the first).
+    pub fn journal(&self, name: &str) -> Result<(Journal, Vec<String>), RunDirError> {
+        Journal::open(self.file(name))
+    }
+}
+
+/// An append-only file of lines, one record a line, that a service restarted after a crash
+/// reads back to go on where its predecessor stopped.
+pub struct Journal {
+    path: PathBuf,
+    file: fs::File,
+}
+
+/// A journal's whole lines: a line a crash cut short is a record not written.
+fn whole_lines(text: &str) -> &str {
+    &text[..text.rfind('\n').map_or(0, |i| i + 1)]
+}
+
+impl Journal {
+    fn open(path: PathBuf) -> Result<(Self, Vec<String>), RunDirError> {
+        let io = |e| RunDirError::Io(path.clone(), e);
+        let text = match fs::read_to_string(&path) {
+            Ok(text) => text,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => String::new(),
+            Err(e) => return Err(io(e)),
+        };
+        let file = fs::OpenOptions::new().create(true).append(true).open(&path).map_err(io)?;
+        let whole = whole_lines(&text);
+        // (Cut back, so that the next record starts a line of its own.)
+        file.set_len(whole.len() as u64).map_err(io)?;
+        let lines = whole.lines().map(str::to_string).collect();
+        Ok((Self { path, file }, lines))
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Appends `line` (which holds no newline) in one write, so that a kill cannot leave half
+    /// a record for the next one to run into.
+    pub fn append(&mut self, line: &str) -> Result<(), RunDirError> {
+        debug_assert!(!line.contains('\n'));
+        self.file.write_all(format!("{line}\n").as_bytes()).map_err(|e| RunDirError::Io(self.path.clone(), e))
+    }
 }
 
 /// Writes `value` as JSON to `path` through a temporary file and a rename, so a reader never
@@ -145,4 +191,32 @@ pub fn shm_files(prefix: &str) -> Vec<PathBuf> {
         .filter(|e| e.file_name().to_string_lossy().starts_with(prefix))
         .map(|e| e.path())
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_journal_line_cut_short_is_not_a_record() {
+        assert_eq!(whole_lines("260\n261\n26"), "260\n261\n");
+        assert_eq!(whole_lines("260\n261\n"), "260\n261\n");
+        assert_eq!(whole_lines("26"), "");
+    }
+
+    #[test]
+    fn a_reopened_journal_gives_its_whole_lines_and_appends_after_them() {
+        let dir = std::env::temp_dir().join(format!("mmsim-journal-{}", std::process::id()));
+        fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("j");
+        fs::write(&path, "a\nb\nc-cut").unwrap();
+        let (mut j, lines) = Journal::open(path.clone()).unwrap();
+        assert_eq!(lines, ["a", "b"]);
+        j.append("d").unwrap();
+        drop(j);
+        assert_eq!(fs::read_to_string(&path).unwrap(), "a\nb\nd\n");
+        let (_, lines) = Journal::open(path).unwrap();
+        assert_eq!(lines, ["a", "b", "d"]);
+        fs::remove_dir_all(dir).unwrap();
+    }
 }

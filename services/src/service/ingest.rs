@@ -12,7 +12,6 @@
 //! finished instead of streaming the run again.
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::io::Write as _;
 use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
@@ -22,6 +21,7 @@ use shared_types::{DType, Modality, ModalityMask, Stage, TensorHeader};
 
 use super::{Context, ServiceError};
 use crate::data::clips::{ClipDataset, Split};
+use crate::run_dir::Journal;
 use crate::transport::{AnyPublisher, TensorPublisher, now_ns};
 
 /// Clip ids of pass `p` start at `p · PASS_STRIDE`.
@@ -38,52 +38,24 @@ pub struct IngestReport {
     pub passes_done: u32,
 }
 
-/// `ingest.progress` in the run directory: the ids of the clips this run has streamed whole, a
-/// line each.
-struct Progress {
-    path: std::path::PathBuf,
-    file: std::fs::File,
-}
+/// The ids of the clips this run has streamed whole, a line each, in the run directory.
+pub const PROGRESS: &str = "ingest.progress";
 
-/// A progress file's whole lines: a line a crash cut short is a clip not finished, streamed again.
-fn whole_lines(text: &str) -> &str {
-    &text[..text.rfind('\n').map_or(0, |i| i + 1)]
-}
-
-impl Progress {
-    /// Opens the run's progress file for appending, with the report of what an earlier ingest of
-    /// this run streamed (empty for the first).
-    fn open(ctx: &Context) -> Result<(Self, IngestReport), ServiceError> {
-        let path = ctx.run.file("ingest.progress");
-        let fail = |e: std::io::Error| ServiceError::Failed(format!("{}: {e}", path.display()));
-        let text = match std::fs::read_to_string(&path) {
-            Ok(text) => text,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => String::new(),
-            Err(e) => return Err(fail(e)),
-        };
-        let file = std::fs::OpenOptions::new().create(true).append(true).open(&path).map_err(fail)?;
-        let mut report = IngestReport::default();
-        if !text.is_empty() {
-            report = ctx.run.read_json("ingest.json").unwrap_or_default();
-            let whole = whole_lines(&text);
-            report.clips = whole.lines().filter_map(|l| l.parse().ok()).collect();
-            // (Cut off, so that the next id starts a line of its own.)
-            file.set_len(whole.len() as u64).map_err(fail)?;
-            tracing::warn!(
-                clips = report.clips.len(),
-                passes = report.passes_done,
-                "an earlier ingest of this run streamed these; going on after them"
-            );
-        }
-        Ok((Self { path, file }, report))
+/// The journal of streamed clips, with the report of what an earlier ingest of this run
+/// streamed (empty for the first).
+fn open_progress(ctx: &Context) -> Result<(Journal, IngestReport), ServiceError> {
+    let (journal, lines) = ctx.run.journal(PROGRESS)?;
+    let mut report = IngestReport::default();
+    if !lines.is_empty() {
+        report = ctx.run.read_json("ingest.json").unwrap_or_default();
+        report.clips = lines.iter().filter_map(|l| l.parse().ok()).collect();
+        tracing::warn!(
+            clips = report.clips.len(),
+            passes = report.passes_done,
+            "an earlier ingest of this run streamed these; going on after them"
+        );
     }
-
-    fn record(&mut self, clip_id: u64) -> Result<(), ServiceError> {
-        // One write, so that a kill cannot leave half an id for the next line to run into.
-        self.file
-            .write_all(format!("{clip_id}\n").as_bytes())
-            .map_err(|e| ServiceError::Failed(format!("{}: {e}", self.path.display())))
-    }
+    Ok((journal, report))
 }
 
 /// One clip as ingest publishes it.
@@ -244,7 +216,7 @@ pub fn run(ctx: &Context) -> Result<(), ServiceError> {
     ctx.mark_ready()?;
     outputs.handshake()?;
     let g = ds.geometry;
-    let (mut progress, mut report) = Progress::open(ctx)?;
+    let (mut progress, mut report) = open_progress(ctx)?;
     let done: BTreeSet<u64> = report.clips.iter().copied().collect();
     report.modalities = mask.iter().collect();
     let passes = ctx.config.passes.max(1) as u64;
@@ -304,7 +276,7 @@ pub fn run(ctx: &Context) -> Result<(), ServiceError> {
                 },
             )?;
             report.clips.push(clip_id);
-            progress.record(clip_id)?;
+            progress.append(&clip_id.to_string())?;
             outputs.publish_stats_when_due(&inputs)?;
         }
         // A paced pass lasts one interval per clip: ending the streams at once would have the
@@ -320,16 +292,4 @@ pub fn run(ctx: &Context) -> Result<(), ServiceError> {
     ctx.run.write_json("ingest.json", &report)?;
     tracing::info!(clips = report.clips.len(), "ingest done");
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::whole_lines;
-
-    #[test]
-    fn a_progress_line_cut_short_is_not_a_clip_streamed() {
-        assert_eq!(whole_lines("260\n261\n26"), "260\n261\n");
-        assert_eq!(whole_lines("260\n261\n"), "260\n261\n");
-        assert_eq!(whole_lines("26"), "");
-    }
 }

@@ -3,8 +3,11 @@
 //! stream, the aggregate with confidence intervals in `scores.json` and, with `[run].report`,
 //! the report. With a `weights` directory, also LPIPS per predicted frame and FVD per run
 //! ([`crate::perceptual`]).
+//!
+//! Each clip's report is appended to `scores.jsonl` in the run directory as it is scored, so a
+//! scorer restarted after a crash keeps the clips its predecessor scored.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 
 use model::metrics::{ClipScores, score_clip};
 use serde::{Deserialize, Serialize};
@@ -13,6 +16,7 @@ use shared_types::{DType, Stage, TensorHeader};
 
 use super::{Context, Flow, Handler, Inputs, Outputs, ServiceError, serve};
 use crate::perceptual::Perceptual;
+use crate::run_dir::Journal;
 use crate::transport::{AnyPublisher, AnySubscriber, now_ns};
 
 /// Per-stage and end-to-end latency of one clip, in milliseconds.
@@ -81,7 +85,33 @@ pub fn latency(h: &TensorHeader, scored_ns: u64) -> Latency {
     l
 }
 
+/// Each clip's report as scored, a JSON line each, in the run directory.
+pub const JOURNAL: &str = "scores.jsonl";
+
+/// The journal of scored clips, with the reports an earlier scorer of this run wrote to it.
+fn open_journal(ctx: &Context) -> Result<(Journal, Vec<ClipReport>), ServiceError> {
+    let (journal, lines) = ctx.run.journal(JOURNAL)?;
+    let reports = lines
+        .iter()
+        .enumerate()
+        .map(|(i, l)| {
+            serde_json::from_str(l).map_err(|e| {
+                ServiceError::Failed(format!(
+                    "{} line {}: not a clip's scores ({e}); move the file aside to score the run afresh",
+                    journal.path().display(),
+                    i + 1
+                ))
+            })
+        })
+        .collect::<Result<Vec<ClipReport>, _>>()?;
+    if !reports.is_empty() {
+        tracing::warn!(clips = reports.len(), "an earlier scorer of this run scored these; keeping them");
+    }
+    Ok((journal, reports))
+}
+
 pub fn run(ctx: &Context) -> Result<(), ServiceError> {
+    let (journal, reports) = open_journal(ctx)?;
     let (inputs, mut outputs) = ctx.ports()?;
     let index = |k: TopicKind| inputs.subs.iter().position(|s| TopicKind::of(s.topic()) == k);
     let mut scorer = Scorer {
@@ -93,8 +123,11 @@ pub fn run(ctx: &Context) -> Result<(), ServiceError> {
         predicted: BTreeMap::new(),
         truth: BTreeMap::new(),
         context: BTreeMap::new(),
-        reports: Vec::new(),
-        strips: 0,
+        scored: reports.iter().map(|r| r.scores.clip_id).collect(),
+        inherited: reports.len(),
+        strips: reports.len().min(crate::report::MAX_STRIPS),
+        reports,
+        journal,
         ended: false,
         perceptual: match &ctx.config.weights {
             Some(dir) => Perceptual::load(dir).map_err(|e| ServiceError::Failed(format!("{e:#}")))?,
@@ -117,6 +150,10 @@ struct Scorer<'c> {
     truth: BTreeMap<u64, Vec<u8>>,
     context: BTreeMap<u64, Vec<u8>>,
     reports: Vec<ClipReport>,
+    /// The clips in `reports`, and how many of them an earlier scorer of this run scored.
+    scored: BTreeSet<u64>,
+    inherited: usize,
+    journal: Journal,
     /// Strips written by this run (a report directory may hold an earlier run's).
     strips: usize,
     ended: bool,
@@ -144,6 +181,12 @@ impl Scorer<'_> {
         for clip in ready {
             let (pred, h) = self.predicted.remove(&clip).expect("listed");
             let truth = self.truth.remove(&clip).expect("listed");
+            if self.scored.contains(&clip) {
+                // Streamed again by an ingest restarted before it could note the clip done.
+                tracing::warn!(clip, "already scored; the repeat is not scored again");
+                self.context.remove(&clip);
+                continue;
+            }
             let started = now_ns();
             let dims = h.shape();
             let (f, hh, ww) = (dims[0], dims[2], dims[3]);
@@ -184,6 +227,8 @@ impl Scorer<'_> {
             } else {
                 self.context.remove(&clip);
             }
+            self.journal.append(&serde_json::to_string(&report).expect("serializable"))?;
+            self.scored.insert(clip);
             self.reports.push(report);
         }
         Ok(())
@@ -194,10 +239,25 @@ impl Scorer<'_> {
         let mut summary = model::metrics::summarize(&clips);
         summary.fvd = self.perceptual.fvd();
         summary.notes = std::mem::take(&mut self.perceptual.notes);
+        if self.inherited > 0 && summary.fvd.is_some() {
+            summary.notes.push(format!(
+                "FVD is of the clips scored after the scorer restarted: the {} scored before are in the per-clip scores, not in FVD",
+                self.inherited
+            ));
+        }
         if !self.predicted.is_empty() {
             let ids: Vec<String> = self.predicted.keys().map(u64::to_string).collect();
             summary.notes.push(format!(
                 "{} predicted clip(s) had no true frames by the end of the stream and are not scored: {}",
+                ids.len(),
+                ids.join(", ")
+            ));
+        }
+        let lost = self.never_predicted();
+        if !lost.is_empty() {
+            let ids: Vec<String> = lost.iter().map(u64::to_string).collect();
+            summary.notes.push(format!(
+                "{} clip(s) that ingest streamed never reached the scorer predicted (a service on the way was down when they passed) and are not scored: {}",
                 ids.len(),
                 ids.join(", ")
             ));
@@ -211,6 +271,17 @@ impl Scorer<'_> {
         self.publish_json(outputs, &summary, shared_types::header::FLAG_END_OF_STREAM)?;
         tracing::info!(clips = clips.len(), mse = summary.mse.mean, psnr = summary.psnr.mean, "scored");
         Ok(())
+    }
+}
+
+impl Scorer<'_> {
+    /// The clips ingest's journal lists that were neither scored nor predicted.
+    fn never_predicted(&self) -> Vec<u64> {
+        let Ok(text) = std::fs::read_to_string(self.ctx.run.file(super::ingest::PROGRESS)) else {
+            return Vec::new(); // a replay, or no ingest in this run
+        };
+        let streamed: BTreeSet<u64> = text.lines().filter_map(|l| l.parse().ok()).collect();
+        streamed.into_iter().filter(|c| !self.scored.contains(c) && !self.predicted.contains_key(c)).collect()
     }
 }
 
