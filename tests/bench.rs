@@ -118,3 +118,26 @@ fn the_pipeline_bench_reports_every_stage_and_an_overhead_inside_the_end_to_end_
     assert_eq!(hops.len(), 4, "{hops:?}");
     assert!(hops.iter().all(|h| !h.starts_with("scorer")), "{hops:?}");
 }
+
+/// `bench transport` measures each transport at each payload size, with ordered percentiles:
+/// a transport that fails to deliver (or a peer process that never starts) ends the command
+/// with an error instead.
+#[test]
+fn the_transport_bench_measures_every_transport_at_every_size() {
+    let s = Scratch::new();
+    let out = s.cmd(&["bench", "transport", "--samples", "40", "--messages", "40", "--json"]).output().unwrap();
+    assert!(out.status.success(), "bench failed: {}", String::from_utf8_lossy(&out.stderr));
+    let rows: Vec<Value> = serde_json::from_slice(&out.stdout).expect("a JSON array of rows");
+    let mut seen = std::collections::BTreeMap::<String, Vec<u64>>::new();
+    for r in &rows {
+        let f = |k: &str| r[k].as_f64().unwrap_or_else(|| panic!("{k} in {r}"));
+        assert!(0.0 < f("p50_us") && f("p50_us") <= f("p99_us") && f("p99_us") <= f("p999_us"), "{r}");
+        assert!(f("msgs_per_s") > 0.0, "{r}");
+        seen.entry(r["transport"].as_str().unwrap().into()).or_default().push(r["bytes"].as_u64().unwrap());
+    }
+    let names: Vec<&str> = seen.keys().map(String::as_str).collect();
+    assert_eq!(names, ["iceoryx2", "iceoryx2-bare", "unix-socket"], "{rows:?}");
+    for sizes in seen.values() {
+        assert_eq!(sizes, &[1024, 65536, 1 << 20, 4 << 20], "{rows:?}");
+    }
+}
