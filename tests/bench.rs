@@ -125,7 +125,8 @@ fn the_pipeline_bench_reports_every_stage_and_an_overhead_inside_the_end_to_end_
 #[test]
 fn the_transport_bench_measures_every_transport_at_every_size() {
     let s = Scratch::new();
-    let out = s.cmd(&["bench", "transport", "--samples", "40", "--messages", "40", "--json"]).output().unwrap();
+    let out =
+        s.cmd(&["bench", "transport", "--samples", "40", "--messages", "40", "--json"]).output().unwrap();
     assert!(out.status.success(), "bench failed: {}", String::from_utf8_lossy(&out.stderr));
     let rows: Vec<Value> = serde_json::from_slice(&out.stdout).expect("a JSON array of rows");
     let mut seen = std::collections::BTreeMap::<String, Vec<u64>>::new();

@@ -391,7 +391,10 @@ fn a_restarted_scorer_keeps_what_it_had_scored() {
         assert!(!notes.contains("never reached the scorer"), "{notes}");
     } else {
         let named = lost.iter().map(u64::to_string).collect::<Vec<_>>().join(", ");
-        assert!(notes.contains(&format!("are not scored: {named}")), "{lost:?} lost but the notes say {notes}");
+        assert!(
+            notes.contains(&format!("are not scored: {named}")),
+            "{lost:?} lost but the notes say {notes}"
+        );
     }
 }
 

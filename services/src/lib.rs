@@ -33,6 +33,7 @@ pub mod report;
 pub mod robustness;
 pub mod run_dir;
 pub mod service;
+pub mod status_table;
 pub mod supervisor;
 pub mod train;
 pub mod transport;

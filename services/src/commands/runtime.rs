@@ -13,6 +13,7 @@ use crate::cli::{EvalArgs, ReplayArgs, RunSelect, ServiceArgs, StopArgs, SwapArg
 use crate::plan::TopicPlan;
 use crate::run_dir::{self, RunDir, STATE_FILE};
 use crate::service::{self, Context, Ipc, ServiceStats};
+use crate::status_table;
 use crate::supervisor::{self, Request, RunState, ServiceState, Supervisor, UpOptions};
 use crate::transport::TensorSubscriber;
 
@@ -94,7 +95,7 @@ pub fn run_pipeline_with(
         .filter(|s| s.state == ServiceState::Failed)
         .map(|s| s.name.as_str())
         .collect();
-    eprintln!("{}", supervisor::render_table(&sup_state));
+    eprintln!("{}", status_table::render_table(&sup_state));
     if failed.is_empty() {
         Ok((ExitCode::SUCCESS, dir))
     } else {
@@ -170,7 +171,7 @@ pub fn ps(args: RunSelect) -> Result<ExitCode> {
             if state.running { "running" } else { "ended" },
             state.supervisor_pid
         );
-        print!("{}", supervisor::render_services(&state.services));
+        print!("{}", status_table::render_services(&state.services));
     }
     Ok(ExitCode::SUCCESS)
 }
@@ -199,7 +200,7 @@ pub fn top(args: TopArgs) -> Result<ExitCode> {
             continue;
         }
         next += Duration::from_secs(1);
-        println!("{}", supervisor::render_topics(latest.values()));
+        println!("{}", status_table::render_topics(latest.values()));
         shown += 1;
         if args.count.is_some_and(|c| shown >= c) || node.wait(Duration::ZERO).is_err() {
             return Ok(ExitCode::SUCCESS);
