@@ -398,6 +398,40 @@ fn a_restarted_scorer_keeps_what_it_had_scored() {
     }
 }
 
+/// A run stopped by Ctrl-C part way is resumed in its own directory: refused while it runs,
+/// then every clip is streamed and scored once over the two, and the report covers them all.
+#[test]
+fn an_interrupted_run_resumes_where_it_stopped() {
+    let f = fixture();
+    let s = Scratch::new();
+    let p = s.write("pipeline.toml", &pipeline(f, "1.0", "on-failure", ""));
+    let mcap = s.path("run.mcap");
+    let mut up = s.up(&p, &["--clips", "12", "--record", mcap.to_str().unwrap()]);
+    s.wait_state(Duration::from_secs(120), |st| predicted_count(st) >= 3);
+    let run = s.run_dir();
+    let run_arg = run.to_str().unwrap();
+    let out = s.cmd(&["resume", "--run", run_arg, "--quiet"]).output().unwrap();
+    let said = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && said.contains("still has live processes"), "{said}");
+    signal(up.id() as i32, Signal::SIGINT);
+    wait_child(&mut up, Duration::from_secs(60), || s.up_log());
+    let first = scored_ids(&scores(&s));
+    assert!(!first.is_empty() && first.len() < 12, "interrupted part way: {first:?}");
+    let out = s.cmd(&["resume", "--run", run_arg, "--quiet"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(s.run_dir(), run, "the same run directory");
+    let log = std::fs::read_to_string(run.join("logs/ingest.log")).unwrap();
+    assert!(log.contains("going on after them"), "{log}");
+    let ids = ingested(&s);
+    let mut unique = ids.clone();
+    unique.sort_unstable();
+    unique.dedup();
+    assert_eq!(unique.len(), 12, "{ids:?}");
+    assert_eq!(scored_ids(&scores(&s)), unique, "each clip scored once over the two");
+    assert!(first.iter().all(|c| unique.contains(c)));
+    assert!(mcap.is_file() && s.path("run.1.mcap").is_file(), "the recording continues in a file of its own");
+}
+
 /// The scorer's count of predicted clips in a `state.json`.
 fn predicted_count(state: &Value) -> u64 {
     state["stats"]

@@ -24,6 +24,8 @@ pub struct Cli {
 pub enum Command {
     /// Start every service of a pipeline and watch over them until the run ends or Ctrl-C
     Up(UpArgs),
+    /// Start an ended or interrupted run again where it stopped, in its own directory
+    Resume(ResumeArgs),
     /// Publish a recording's sensor and video streams through a pipeline again
     Replay(ReplayArgs),
     /// Run a pipeline over a split in batch and write its metric table
@@ -83,6 +85,16 @@ pub struct UpArgs {
     /// `weights` in `pipeline.toml`)
     #[arg(long, alias = "lpips-weights")]
     pub weights: Option<PathBuf>,
+    /// Do not print the live view
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct ResumeArgs {
+    /// Run directory (default: the latest run)
+    #[arg(long)]
+    pub run: Option<PathBuf>,
     /// Do not print the live view
     #[arg(long)]
     pub quiet: bool,

@@ -73,6 +73,33 @@ impl RunDir {
         Ok(Self { path, id })
     }
 
+    /// Makes an ended run's directory ready for its services to start again: the iceoryx2
+    /// resources and control socket a crashed supervisor left are removed, the readiness marks
+    /// of the processes that ended are cleared, and `latest` points at the run.
+    pub fn reopen(&self) -> Result<(), RunDirError> {
+        let io = |p: PathBuf| move |e| RunDirError::Io(p, e);
+        for f in shm_files(&self.shm_prefix()) {
+            fs::remove_file(&f).map_err(io(f.clone()))?;
+        }
+        for dir in ["iox2", "ready"] {
+            let d = self.file(dir);
+            if d.exists() {
+                fs::remove_dir_all(&d).map_err(io(d.clone()))?;
+            }
+        }
+        fs::create_dir(self.file("iox2")).map_err(io(self.file("iox2")))?;
+        let socket = self.file(CONTROL_SOCKET);
+        if socket.exists() {
+            fs::remove_file(&socket).map_err(io(socket.clone()))?;
+        }
+        if let Some(base) = self.path.parent() {
+            let link = base.join(LATEST);
+            let _ = fs::remove_file(&link);
+            let _ = std::os::unix::fs::symlink(&self.id, &link);
+        }
+        Ok(())
+    }
+
     /// The most recent run under `base`.
     pub fn latest(base: &Path) -> Result<Self, RunDirError> {
         let link = base.join(LATEST);

@@ -14,6 +14,7 @@ use crate::cli::{BenchCommand, Cli, Command};
 pub fn run(cli: Cli) -> Result<ExitCode> {
     match cli.command {
         Command::Up(args) => runtime::up(args),
+        Command::Resume(args) => runtime::resume(args),
         Command::Replay(args) => runtime::replay(args),
         Command::Eval(args) => runtime::eval(args),
         Command::Compare(args) => crate::compare::run(&args.a, &args.b, args.json),

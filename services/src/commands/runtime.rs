@@ -9,7 +9,9 @@ use iceoryx2::prelude::*;
 use shared_types::pipeline::{Pipeline, ServiceKind};
 use shared_types::topic;
 
-use crate::cli::{EvalArgs, ReplayArgs, RunSelect, ServiceArgs, StopArgs, SwapArgs, TopArgs, UpArgs};
+use crate::cli::{
+    EvalArgs, ReplayArgs, ResumeArgs, RunSelect, ServiceArgs, StopArgs, SwapArgs, TopArgs, UpArgs,
+};
 use crate::plan::TopicPlan;
 use crate::run_dir::{self, RunDir, STATE_FILE};
 use crate::service::{self, Context, Ipc, ServiceStats};
@@ -82,11 +84,22 @@ pub fn run_pipeline_with(
     let geometry = crate::geometry::of_pipeline(&pipeline)?;
     let plan = TopicPlan::derive(&pipeline, geometry.as_ref())?;
     let run = RunDir::create(&run_dir::base_dir())?;
+    supervise_in(run, pipeline, &plan, quiet, started)
+}
+
+/// Supervises `pipeline`'s services in `run` to the end of the run.
+fn supervise_in(
+    run: RunDir,
+    pipeline: Pipeline,
+    plan: &TopicPlan,
+    quiet: bool,
+    started: impl FnOnce(&RunDir),
+) -> Result<(ExitCode, RunDir)> {
     tracing::info!(run = %run.path.display(), "starting {} services", pipeline.enabled().count());
     let exe = std::env::current_exe().context("cannot find the running `mmsim` executable")?;
     let live = !quiet && std::io::IsTerminal::is_terminal(&std::io::stderr());
     let dir = run.clone();
-    let sup = Supervisor::new(run, pipeline, &plan, UpOptions { exe, live })?;
+    let sup = Supervisor::new(run, pipeline, plan, UpOptions { exe, live })?;
     started(&dir);
     let sup_state = run_supervisor(sup)?;
     let failed: Vec<_> = sup_state
@@ -102,6 +115,50 @@ pub fn run_pipeline_with(
         eprintln!("error: failed services: {}", failed.join(", "));
         Ok((ExitCode::FAILURE, dir))
     }
+}
+
+/// `mmsim resume`: the services of a run that has ended (finished, stopped by Ctrl-C, or its
+/// supervisor killed) started again in the run's own directory, with its pipeline. Ingest goes
+/// on after the clips the run has scored, streaming again those it had streamed but that never
+/// came back scored; the scorer keeps its scores (`scores.jsonl`); a recorder continues in the
+/// next `F.N.mcap`; logs are appended to.
+pub fn resume(args: ResumeArgs) -> Result<ExitCode> {
+    let run = select_run(&args.run)?;
+    if let Ok(state) = run.read_json::<RunState>(STATE_FILE) {
+        let processes = std::iter::once(("supervisor", Some(state.supervisor_pid)))
+            .chain(state.services.iter().map(|s| (s.instance.as_str(), s.pid)));
+        let live: Vec<String> = processes
+            .filter_map(|(name, pid)| pid.filter(|&p| mmsim_alive(p)).map(|p| format!("{name} (pid {p})")))
+            .collect();
+        if !live.is_empty() {
+            bail!(
+                "run `{}` still has live processes: {}; stop it (Ctrl-C where it runs) before resuming it",
+                run.path.display(),
+                live.join(", ")
+            );
+        }
+    }
+    let pipeline = run.pipeline()?;
+    if pipeline.services.iter().any(|s| s.enabled && s.kind == ServiceKind::Ingest && s.passes > 1) {
+        bail!(
+            "run `{}` streamed several passes for `mmsim robustness`: run that again instead",
+            run.path.display()
+        );
+    }
+    let geometry = crate::geometry::of_pipeline(&pipeline)?;
+    let plan = TopicPlan::derive(&pipeline, geometry.as_ref())?;
+    run.reopen()?;
+    if let Some(scored) = service::scorer::scored_clips(&run)? {
+        let requeued = service::ingest::forget_unscored(&run, &scored)?;
+        tracing::info!(scored = scored.len(), requeued, "resuming run {}", run.id);
+    }
+    supervise_in(run, pipeline, &plan, args.quiet, |_| {}).map(|(code, _)| code)
+}
+
+/// Whether `pid` is a live mmsim process (not another that took the pid of an ended one).
+fn mmsim_alive(pid: u32) -> bool {
+    std::fs::read(format!("/proc/{pid}/cmdline"))
+        .is_ok_and(|c| c.split(|&b| b == 0).next().is_some_and(|exe| exe.ends_with(b"mmsim")))
 }
 
 pub fn replay(args: ReplayArgs) -> Result<ExitCode> {

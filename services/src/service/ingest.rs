@@ -58,6 +58,24 @@ fn open_progress(ctx: &Context) -> Result<(Journal, IngestReport), ServiceError>
     Ok((journal, report))
 }
 
+/// Takes out of a run's progress file the clips not in `scored`, so that an ingest started
+/// again streams them again; returns how many it took out.
+pub fn forget_unscored(run: &crate::run_dir::RunDir, scored: &BTreeSet<u64>) -> Result<usize, ServiceError> {
+    if !run.file(PROGRESS).exists() {
+        return Ok(0);
+    }
+    let (journal, lines) = run.journal(PROGRESS)?;
+    drop(journal);
+    let keep: Vec<&String> = lines.iter().filter(|l| l.parse().is_ok_and(|c| scored.contains(&c))).collect();
+    let text: String = keep.iter().map(|l| format!("{l}\n")).collect();
+    let path = run.file(PROGRESS);
+    let tmp = path.with_extension("tmp");
+    let fail = |e: std::io::Error| ServiceError::Failed(format!("{}: {e}", path.display()));
+    std::fs::write(&tmp, text).map_err(fail)?;
+    std::fs::rename(&tmp, &path).map_err(fail)?;
+    Ok(lines.len() - keep.len())
+}
+
 /// One clip as ingest publishes it.
 pub struct ClipMessage<'a> {
     pub clip_id: u64,

@@ -89,8 +89,8 @@ pub fn latency(h: &TensorHeader, scored_ns: u64) -> Latency {
 pub const JOURNAL: &str = "scores.jsonl";
 
 /// The journal of scored clips, with the reports an earlier scorer of this run wrote to it.
-fn open_journal(ctx: &Context) -> Result<(Journal, Vec<ClipReport>), ServiceError> {
-    let (journal, lines) = ctx.run.journal(JOURNAL)?;
+fn read_journal(run: &crate::run_dir::RunDir) -> Result<(Journal, Vec<ClipReport>), ServiceError> {
+    let (journal, lines) = run.journal(JOURNAL)?;
     let reports = lines
         .iter()
         .enumerate()
@@ -104,14 +104,23 @@ fn open_journal(ctx: &Context) -> Result<(Journal, Vec<ClipReport>), ServiceErro
             })
         })
         .collect::<Result<Vec<ClipReport>, _>>()?;
-    if !reports.is_empty() {
-        tracing::warn!(clips = reports.len(), "an earlier scorer of this run scored these; keeping them");
-    }
     Ok((journal, reports))
 }
 
+/// The clips a run's scorer has scored, from its journal (`None` where it has none).
+pub fn scored_clips(run: &crate::run_dir::RunDir) -> Result<Option<BTreeSet<u64>>, ServiceError> {
+    if !run.file(JOURNAL).exists() {
+        return Ok(None);
+    }
+    let (_, reports) = read_journal(run)?;
+    Ok(Some(reports.iter().map(|r| r.scores.clip_id).collect()))
+}
+
 pub fn run(ctx: &Context) -> Result<(), ServiceError> {
-    let (journal, reports) = open_journal(ctx)?;
+    let (journal, reports) = read_journal(&ctx.run)?;
+    if !reports.is_empty() {
+        tracing::warn!(clips = reports.len(), "an earlier scorer of this run scored these; keeping them");
+    }
     let (inputs, mut outputs) = ctx.ports()?;
     let index = |k: TopicKind| inputs.subs.iter().position(|s| TopicKind::of(s.topic()) == k);
     let mut scorer = Scorer {
