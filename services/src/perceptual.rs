@@ -9,6 +9,7 @@ use anyhow::Result;
 use burn::prelude::*;
 use model::metrics::Fvd;
 use model::perceptual::{I3d, Lpips, frechet_distance, i3d, lpips};
+use serde::{Deserialize, Serialize};
 
 use crate::backend::Cpu;
 use crate::weights::{I3D_FILE, LPIPS_HEADS_FILE, alexnet_file};
@@ -25,6 +26,18 @@ pub struct Perceptual {
     real: Vec<f64>,
     frames: usize,
     pub notes: Vec<String>,
+}
+
+/// One clip's I3D features, as FVD takes them in: what a scorer restarted during a run (or a
+/// resumed run's) restores, so that FVD covers every clip of the run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ClipFeatures {
+    pub clip_id: u64,
+    /// Frames per video (context then predicted).
+    pub frames: usize,
+    /// `[400]` of the predicted video, then of the true one.
+    pub fake: Vec<f64>,
+    pub real: Vec<f64>,
 }
 
 impl Perceptual {
@@ -95,16 +108,19 @@ impl Perceptual {
     }
 
     /// Adds one clip to FVD: context then predicted frames against context then true frames.
+    /// Returns its features where it has them.
+    #[allow(clippy::too_many_arguments)]
     pub fn add_clip(
         &mut self,
+        clip_id: u64,
         context: Option<&[u8]>,
         pred: &[u8],
         truth: &[u8],
         f: usize,
         h: usize,
         w: usize,
-    ) {
-        let Some(net) = &self.i3d else { return };
+    ) -> Option<ClipFeatures> {
+        let net = self.i3d.as_ref()?;
         let context = context.unwrap_or(&[]);
         let frames = context.len() / (3 * h * w) + f;
         if frames < i3d::MIN_FRAMES {
@@ -115,16 +131,23 @@ impl Perceptual {
                 ));
                 self.frames = frames;
             }
-            return;
+            return None;
         }
-        self.frames = frames;
         let video =
             |p: &[u8]| images(&[context, p].concat(), [frames, 3, h, w]).reshape([1, frames, 3, h, w]);
         let features = |p: &[u8]| -> Vec<f64> {
             net.features(video(p)).into_data().convert::<f64>().to_vec().expect("f64")
         };
-        self.fake.extend(features(pred));
-        self.real.extend(features(truth));
+        let clip = ClipFeatures { clip_id, frames, fake: features(pred), real: features(truth) };
+        self.restore(&clip);
+        Some(clip)
+    }
+
+    /// Adds a clip's features computed earlier (by [`Self::add_clip`]).
+    pub fn restore(&mut self, clip: &ClipFeatures) {
+        self.frames = clip.frames;
+        self.fake.extend(&clip.fake);
+        self.real.extend(&clip.real);
     }
 
     /// FVD of the clips added so far, when at least two were.
@@ -194,6 +217,7 @@ mod tests {
         let mut p = Perceptual::load(&dir).unwrap();
         assert!(p.notes.is_empty(), "{:?}", p.notes);
         let (f, s) = (8, 32);
+        let mut saved = Vec::new();
         for clip in 0..3 {
             let truth = frames(f, s, clip as f64);
             let pred = frames(f, s, clip as f64 + 0.3);
@@ -201,10 +225,22 @@ mod tests {
             assert_eq!(lp.len(), f);
             assert!(lp.iter().all(|&d| d > 0.0 && d < 1.5), "{lp:?}");
             assert!(p.frame_lpips(&truth, &truth, f, s, s).unwrap().iter().all(|d| d.abs() < 1e-6));
-            p.add_clip(Some(&frames(4, s, clip as f64 - 1.0)), &pred, &truth, f, s, s);
+            saved.push(
+                p.add_clip(clip, Some(&frames(4, s, clip as f64 - 1.0)), &pred, &truth, f, s, s).unwrap(),
+            );
         }
         let fvd = p.fvd().expect("FVD");
         assert_eq!((fvd.clips, fvd.frames), (3, 12));
+        // Restored from their saved features (through JSON, as the scorer's journal keeps them),
+        // the clips give the same FVD.
+        let mut again = Perceptual::load(&dir).unwrap();
+        for clip in &saved {
+            let line = serde_json::to_string(clip).unwrap();
+            again.restore(&serde_json::from_str(&line).unwrap());
+        }
+        // (serde_json reads a float back to within an ulp.)
+        let restored = again.fvd().unwrap().fvd;
+        assert!((restored - fvd.fvd).abs() < 1e-9 * fvd.fvd, "{restored} against {}", fvd.fvd);
         assert!(fvd.fvd > 0.0 && fvd.fvd.is_finite(), "{fvd:?}");
         assert!(p.notes.iter().any(|n| n.contains("below 401")), "{:?}", p.notes);
         // Frames too small for AlexNet: a note, not a crash.

@@ -15,7 +15,7 @@ use shared_types::topic::TopicKind;
 use shared_types::{DType, Stage, TensorHeader};
 
 use super::{Context, Flow, Handler, Inputs, Outputs, ServiceError, serve};
-use crate::perceptual::Perceptual;
+use crate::perceptual::{ClipFeatures, Perceptual};
 use crate::run_dir::Journal;
 use crate::transport::{AnyPublisher, AnySubscriber, now_ns};
 
@@ -87,24 +87,29 @@ pub fn latency(h: &TensorHeader, scored_ns: u64) -> Latency {
 
 /// Each clip's report as scored, a JSON line each, in the run directory.
 pub const JOURNAL: &str = "scores.jsonl";
+/// Each scored clip's I3D features (for FVD), a JSON line each, in the run directory.
+const FEATURES: &str = "fvd-features.jsonl";
 
-/// The journal of scored clips, with the reports an earlier scorer of this run wrote to it.
-fn read_journal(run: &crate::run_dir::RunDir) -> Result<(Journal, Vec<ClipReport>), ServiceError> {
-    let (journal, lines) = run.journal(JOURNAL)?;
-    let reports = lines
+/// The journal `name`, with the records an earlier scorer of this run wrote to it.
+fn read_journal<T: serde::de::DeserializeOwned>(
+    run: &crate::run_dir::RunDir,
+    name: &str,
+) -> Result<(Journal, Vec<T>), ServiceError> {
+    let (journal, lines) = run.journal(name)?;
+    let records = lines
         .iter()
         .enumerate()
         .map(|(i, l)| {
             serde_json::from_str(l).map_err(|e| {
                 ServiceError::Failed(format!(
-                    "{} line {}: not a clip's scores ({e}); move the file aside to score the run afresh",
+                    "{} line {}: not a scored clip's record ({e}); move the file aside to score the run afresh",
                     journal.path().display(),
                     i + 1
                 ))
             })
         })
-        .collect::<Result<Vec<ClipReport>, _>>()?;
-    Ok((journal, reports))
+        .collect::<Result<Vec<T>, _>>()?;
+    Ok((journal, records))
 }
 
 /// The clips a run's scorer has scored, from its journal (`None` where it has none).
@@ -112,12 +117,13 @@ pub fn scored_clips(run: &crate::run_dir::RunDir) -> Result<Option<BTreeSet<u64>
     if !run.file(JOURNAL).exists() {
         return Ok(None);
     }
-    let (_, reports) = read_journal(run)?;
+    let (_, reports) = read_journal::<ClipReport>(run, JOURNAL)?;
     Ok(Some(reports.iter().map(|r| r.scores.clip_id).collect()))
 }
 
 pub fn run(ctx: &Context) -> Result<(), ServiceError> {
-    let (journal, reports) = read_journal(&ctx.run)?;
+    let (journal, reports) = read_journal::<ClipReport>(&ctx.run, JOURNAL)?;
+    let (features, saved) = read_journal::<ClipFeatures>(&ctx.run, FEATURES)?;
     if !reports.is_empty() {
         tracing::warn!(clips = reports.len(), "an earlier scorer of this run scored these; keeping them");
     }
@@ -133,10 +139,10 @@ pub fn run(ctx: &Context) -> Result<(), ServiceError> {
         truth: BTreeMap::new(),
         context: BTreeMap::new(),
         scored: reports.iter().map(|r| r.scores.clip_id).collect(),
-        inherited: reports.len(),
         strips: reports.len().min(crate::report::MAX_STRIPS),
         reports,
         journal,
+        features,
         ended: false,
         perceptual: match &ctx.config.weights {
             Some(dir) => Perceptual::load(dir).map_err(|e| ServiceError::Failed(format!("{e:#}")))?,
@@ -145,6 +151,13 @@ pub fn run(ctx: &Context) -> Result<(), ServiceError> {
             ),
         },
     };
+    // Features are journalled before their clip's scores, so each scored clip has them.
+    let mut restored = BTreeSet::new();
+    for clip in saved.iter().filter(|c| scorer.scored.contains(&c.clip_id)) {
+        if restored.insert(clip.clip_id) {
+            scorer.perceptual.restore(clip);
+        }
+    }
     ctx.mark_ready()?;
     outputs.handshake()?;
     serve(&inputs, &mut outputs, &mut scorer)?;
@@ -159,10 +172,11 @@ struct Scorer<'c> {
     truth: BTreeMap<u64, Vec<u8>>,
     context: BTreeMap<u64, Vec<u8>>,
     reports: Vec<ClipReport>,
-    /// The clips in `reports`, and how many of them an earlier scorer of this run scored.
+    /// The clips in `reports`.
     scored: BTreeSet<u64>,
-    inherited: usize,
     journal: Journal,
+    /// The journal of each scored clip's features for FVD.
+    features: Journal,
     /// Strips written by this run (a report directory may hold an earlier run's).
     strips: usize,
     ended: bool,
@@ -209,7 +223,10 @@ impl Scorer<'_> {
             let mut scores = score_clip(clip, &pred, &truth, f, hh, ww);
             scores.modalities = h.mask().to_string();
             scores.frame_lpips = self.perceptual.frame_lpips(&pred, &truth, f, hh, ww);
-            self.perceptual.add_clip(self.context.get(&clip).map(Vec::as_slice), &pred, &truth, f, hh, ww);
+            let context = self.context.get(&clip).map(Vec::as_slice);
+            if let Some(features) = self.perceptual.add_clip(clip, context, &pred, &truth, f, hh, ww) {
+                self.features.append(&serde_json::to_string(&features).expect("serializable"))?;
+            }
             let mut hdr = h;
             hdr.stamp_started(Stage::Scorer, started);
             let done = now_ns();
@@ -248,12 +265,6 @@ impl Scorer<'_> {
         let mut summary = model::metrics::summarize(&clips);
         summary.fvd = self.perceptual.fvd();
         summary.notes = std::mem::take(&mut self.perceptual.notes);
-        if self.inherited > 0 && summary.fvd.is_some() {
-            summary.notes.push(format!(
-                "FVD is of the clips scored after the scorer restarted: the {} scored before are in the per-clip scores, not in FVD",
-                self.inherited
-            ));
-        }
         if !self.predicted.is_empty() {
             let ids: Vec<String> = self.predicted.keys().map(u64::to_string).collect();
             summary.notes.push(format!(
