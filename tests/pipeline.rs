@@ -415,6 +415,7 @@ fn an_interrupted_run_resumes_where_it_stopped() {
     assert!(!out.status.success() && said.contains("still has live processes"), "{said}");
     signal(up.id() as i32, Signal::SIGINT);
     wait_child(&mut up, Duration::from_secs(60), || s.up_log());
+    assert!(s.up_log().contains(&format!("mmsim resume --run {run_arg}")), "{}", s.up_log());
     let first = scored_ids(&scores(&s));
     assert!(!first.is_empty() && first.len() < 12, "interrupted part way: {first:?}");
     let out = s.cmd(&["resume", "--run", run_arg, "--quiet"]).output().unwrap();

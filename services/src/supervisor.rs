@@ -76,6 +76,9 @@ pub struct RunState {
     pub run_id: String,
     pub supervisor_pid: u32,
     pub running: bool,
+    /// Ended by Ctrl-C (or SIGTERM) rather than by every service finishing.
+    #[serde(default)]
+    pub interrupted: bool,
     pub services: Vec<ServiceStatus>,
     /// Cleanups of dead nodes' resources, in order.
     pub cleanups: Vec<String>,
@@ -220,6 +223,7 @@ pub struct Supervisor {
     retirees: Vec<Retiree>,
     cleanups: Vec<String>,
     last_live: Instant,
+    interrupted: bool,
 }
 
 impl Supervisor {
@@ -281,6 +285,7 @@ impl Supervisor {
             retirees: Vec::new(),
             cleanups: Vec::new(),
             last_live: Instant::now(),
+            interrupted: false,
         })
     }
 
@@ -400,6 +405,7 @@ impl Supervisor {
             if interrupted || all_done {
                 if interrupted {
                     tracing::info!("stop requested; stopping every service");
+                    self.interrupted = true;
                 }
                 return Ok(());
             }
@@ -933,6 +939,7 @@ impl Supervisor {
             run_id: self.run.id.clone(),
             supervisor_pid: std::process::id(),
             running,
+            interrupted: self.interrupted,
             services: self.slots.iter().map(|s| s.status.clone()).collect(),
             cleanups: self.cleanups.clone(),
             stats: self.latest_stats.clone(),

@@ -109,6 +109,9 @@ fn supervise_in(
         .map(|s| s.name.as_str())
         .collect();
     eprintln!("{}", status_table::render_table(&sup_state));
+    if sup_state.interrupted {
+        eprintln!("interrupted: `mmsim resume --run {}` goes on where it stopped", dir.path.display());
+    }
     if failed.is_empty() {
         Ok((ExitCode::SUCCESS, dir))
     } else {
