@@ -228,7 +228,11 @@ pub fn ps(args: RunSelect) -> Result<ExitCode> {
         println!(
             "run {} ({}, supervisor pid {})",
             state.run_id,
-            if state.running { "running" } else { "ended" },
+            match (state.running, state.interrupted) {
+                (true, _) => "running",
+                (false, true) => "interrupted; `mmsim resume` goes on with it",
+                (false, false) => "ended",
+            },
             state.supervisor_pid
         );
         print!("{}", status_table::render_services(&state.services));
