@@ -431,6 +431,10 @@ fn an_interrupted_run_resumes_where_it_stopped() {
     assert_eq!(scored_ids(&scores(&s)), unique, "each clip scored once over the two");
     assert!(first.iter().all(|c| unique.contains(c)));
     assert!(mcap.is_file() && s.path("run.1.mcap").is_file(), "the recording continues in a file of its own");
+    // A finished run resumed has nothing left to stream and keeps its scores.
+    let out = s.cmd(&["resume", "--run", run_arg, "--quiet"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(scored_ids(&scores(&s)), unique);
 }
 
 /// The scorer's count of predicted clips in a `state.json`.
