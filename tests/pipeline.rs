@@ -384,18 +384,18 @@ fn a_restarted_scorer_keeps_what_it_had_scored() {
     assert!(before.iter().all(|c| scored.contains(c)), "{before:?} were scored before the kill: {scored:?}");
     let ids = ingested(&s);
     assert_eq!(scored.last(), ids.iter().max(), "the replacement scores the clips after the kill");
-    // Every clip ingest streamed is scored or named as lost.
-    let notes = sc["summary"]["notes"].to_string();
+    // Every clip ingest streamed is scored or named as not scored (a prediction that came
+    // without its true frames, or a clip that never came).
+    let mut named: Vec<u64> = sc["summary"]["notes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|n| n.as_str()?.split_once("are not scored: ").map(|(_, ids)| ids.to_string()))
+        .flat_map(|ids| ids.split(", ").map(|c| c.parse::<u64>().unwrap()).collect::<Vec<_>>())
+        .collect();
+    named.sort_unstable();
     let lost: Vec<u64> = ids.into_iter().filter(|c| !scored.contains(c)).collect();
-    if lost.is_empty() {
-        assert!(!notes.contains("never reached the scorer"), "{notes}");
-    } else {
-        let named = lost.iter().map(u64::to_string).collect::<Vec<_>>().join(", ");
-        assert!(
-            notes.contains(&format!("are not scored: {named}")),
-            "{lost:?} lost but the notes say {notes}"
-        );
-    }
+    assert_eq!(named, lost, "{}", sc["summary"]["notes"]);
 }
 
 /// A run stopped by Ctrl-C part way is resumed in its own directory: refused while it runs,
@@ -410,16 +410,17 @@ fn an_interrupted_run_resumes_where_it_stopped() {
     s.wait_state(Duration::from_secs(120), |st| predicted_count(st) >= 3);
     let run = s.run_dir();
     let run_arg = run.to_str().unwrap();
-    let out = s.cmd(&["resume", "--run", run_arg, "--quiet"]).output().unwrap();
-    let said = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && said.contains("still has live processes"), "{said}");
+    let resume =
+        |name: &str| s.run_logged(&["resume", "--run", run_arg, "--quiet"], name, Duration::from_secs(180));
+    let (status, said) = resume("resume-while-running");
+    assert!(!status.success() && said.contains("is still running"), "{said}");
     signal(up.id() as i32, Signal::SIGINT);
     wait_child(&mut up, Duration::from_secs(60), || s.up_log());
     assert!(s.up_log().contains(&format!("mmsim resume --run {run_arg}")), "{}", s.up_log());
     let first = scored_ids(&scores(&s));
     assert!(!first.is_empty() && first.len() < 12, "interrupted part way: {first:?}");
-    let out = s.cmd(&["resume", "--run", run_arg, "--quiet"]).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let (status, said) = resume("resume");
+    assert!(status.success(), "{said}");
     assert_eq!(s.run_dir(), run, "the same run directory");
     let log = std::fs::read_to_string(run.join("logs/ingest.log")).unwrap();
     assert!(log.contains("going on after them"), "{log}");
@@ -431,10 +432,46 @@ fn an_interrupted_run_resumes_where_it_stopped() {
     assert_eq!(scored_ids(&scores(&s)), unique, "each clip scored once over the two");
     assert!(first.iter().all(|c| unique.contains(c)));
     assert!(mcap.is_file() && s.path("run.1.mcap").is_file(), "the recording continues in a file of its own");
-    // A finished run resumed has nothing left to stream and keeps its scores.
-    let out = s.cmd(&["resume", "--run", run_arg, "--quiet"]).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    assert_eq!(scored_ids(&scores(&s)), unique);
+    // A finished run has nothing to resume, and is left as it is.
+    let before = std::fs::read(run.join("scores.json")).unwrap();
+    let (status, said) = resume("resume-finished");
+    assert!(!status.success() && said.contains("nothing to resume"), "{said}");
+    assert_eq!(std::fs::read(run.join("scores.json")).unwrap(), before);
+    assert!(!s.path("run.2.mcap").exists(), "no empty recording");
+}
+
+/// Ingest streams every clip while the sampler is frozen (its buffer full, so the rest pass it
+/// by), and the run is stopped with Ctrl-C: ingest had finished its pass, but most clips were
+/// never scored. The resumed run streams those again, and every clip ends up scored once.
+#[test]
+fn a_resumed_run_streams_again_the_clips_that_were_never_scored() {
+    let f = fixture();
+    let s = Scratch::new();
+    let text = pipeline(f, "\"fast\"", "on-failure", "")
+        .replace("deadline_ms = 600", "deadline_ms = 600\nstall_timeout_ms = 300");
+    let p = s.write("pipeline.toml", &text);
+    let mut up = s.up(&p, &["--clips", "12"]);
+    let state = s.wait_state(Duration::from_secs(120), |st| pid_of(st, "sampler").is_some());
+    signal(pid_of(&state, "sampler").unwrap(), Signal::SIGSTOP);
+    let run = s.run_dir();
+    let deadline = std::time::Instant::now() + Duration::from_secs(120);
+    while s.run_json_opt("ingest.json").is_none_or(|r| r["passes_done"] != 1) {
+        assert!(std::time::Instant::now() < deadline, "ingest did not finish its pass:\n{}", s.up_log());
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    signal(up.id() as i32, Signal::SIGINT);
+    wait_child(&mut up, Duration::from_secs(60), || s.up_log());
+    let first = scored_ids(&scores(&s));
+    assert!(first.len() < 12, "{first:?}");
+    let run_arg = run.to_str().unwrap();
+    let (status, said) =
+        s.run_logged(&["resume", "--run", run_arg, "--quiet"], "resume", Duration::from_secs(180));
+    assert!(status.success(), "{said}");
+    let mut ids = ingested(&s);
+    ids.sort_unstable();
+    ids.dedup();
+    assert_eq!(ids.len(), 12);
+    assert_eq!(scored_ids(&scores(&s)), ids, "{}", scores(&s)["summary"]["notes"]);
 }
 
 /// The scorer's count of predicted clips in a `state.json`.

@@ -76,6 +76,17 @@ impl Scratch {
         self.cmd(&args).stdout(Stdio::null()).stderr(log).spawn().expect("spawn mmsim up")
     }
 
+    /// Runs `mmsim ARGS` to its end (within `timeout`), its stderr in `<name>.log`; returns the
+    /// status and that log.
+    pub fn run_logged(&self, args: &[&str], name: &str, timeout: Duration) -> (ExitStatus, String) {
+        let path = self.path(&format!("{name}.log"));
+        let log = fs::File::create(&path).expect("log");
+        let mut child = self.cmd(args).stdout(Stdio::null()).stderr(log).spawn().expect("spawn mmsim");
+        let read = || fs::read_to_string(&path).unwrap_or_default();
+        let status = wait_child(&mut child, timeout, read);
+        (status, read())
+    }
+
     pub fn up_log(&self) -> String {
         fs::read_to_string(self.path("up.log")).unwrap_or_default()
     }
@@ -106,6 +117,11 @@ impl Scratch {
     }
 
     /// A JSON file the run wrote, e.g. a pattern sink's report.
+    /// The latest run's JSON file `name`, once it exists and parses.
+    pub fn run_json_opt(&self, name: &str) -> Option<Value> {
+        serde_json::from_str(&fs::read_to_string(self.runs().join("latest").join(name)).ok()?).ok()
+    }
+
     pub fn run_json(&self, name: &str) -> Value {
         let text = fs::read_to_string(self.run_dir().join(name))
             .unwrap_or_else(|e| panic!("{name}: {e}\n{}", self.up_log()));

@@ -143,6 +143,12 @@ impl Perceptual {
         Some(clip)
     }
 
+    /// Forgets the features added so far.
+    pub fn clear_features(&mut self) {
+        self.fake.clear();
+        self.real.clear();
+    }
+
     /// Adds a clip's features computed earlier (by [`Self::add_clip`]).
     pub fn restore(&mut self, clip: &ClipFeatures) {
         self.frames = clip.frames;

@@ -20,6 +20,7 @@ pub const PIPELINE_FILE: &str = "pipeline.json";
 pub const PLAN_FILE: &str = "plan.json";
 pub const STATE_FILE: &str = "state.json";
 pub const CONTROL_SOCKET: &str = "control.sock";
+const LOCK_FILE: &str = "supervisor.lock";
 const LATEST: &str = "latest";
 
 #[derive(Debug, thiserror::Error)]
@@ -32,6 +33,14 @@ pub enum RunDirError {
     NoRun(PathBuf),
     #[error("iceoryx2 configuration for `{}`: {}", .0.display(), .1)]
     Iceoryx(PathBuf, String),
+    #[error("run `{}` is supervised by a live process (it holds the run's lock)", .0.display())]
+    Locked(PathBuf),
+}
+
+/// A run's lock, held until dropped (see [`RunDir::lock`]).
+#[derive(Debug)]
+pub struct RunLock {
+    _file: fs::File,
 }
 
 /// Where runs live: `$MMSIM_RUN_BASE`, else `/tmp/mmsim-<uid>`.
@@ -71,6 +80,23 @@ impl RunDir {
             .ok_or_else(|| RunDirError::Parse(path.clone(), "no run id in the path".into()))?
             .to_string();
         Ok(Self { path, id })
+    }
+
+    /// Takes the run's lock, which its supervisor holds for as long as it lives; fails with
+    /// [`RunDirError::Locked`] while another process holds it.
+    pub fn lock(&self) -> Result<RunLock, RunDirError> {
+        let path = self.file(LOCK_FILE);
+        let file = fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&path)
+            .map_err(|e| RunDirError::Io(path.clone(), e))?;
+        match file.try_lock() {
+            Ok(()) => Ok(RunLock { _file: file }),
+            Err(fs::TryLockError::WouldBlock) => Err(RunDirError::Locked(self.path.clone())),
+            Err(fs::TryLockError::Error(e)) => Err(RunDirError::Io(path, e)),
+        }
     }
 
     /// Makes an ended run's directory ready for its services to start again: the iceoryx2
@@ -179,8 +205,11 @@ impl Journal {
         };
         let file = fs::OpenOptions::new().create(true).append(true).open(&path).map_err(io)?;
         let whole = whole_lines(&text);
-        // (Cut back, so that the next record starts a line of its own.)
-        file.set_len(whole.len() as u64).map_err(io)?;
+        if whole.len() < text.len() {
+            // A cut record: cut back, so that the next one starts a line of its own. (Only
+            // then: another process of the run may be appending to a whole journal.)
+            file.set_len(whole.len() as u64).map_err(io)?;
+        }
         let lines = whole.lines().map(str::to_string).collect();
         Ok((Self { path, file }, lines))
     }

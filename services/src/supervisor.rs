@@ -25,7 +25,7 @@ use shared_types::pipeline::{Pipeline, RestartPolicy, ServiceConfig};
 use shared_types::topic;
 
 use crate::plan::TopicPlan;
-use crate::run_dir::{self, CONTROL_SOCKET, PIPELINE_FILE, PLAN_FILE, RunDir, STATE_FILE};
+use crate::run_dir::{self, CONTROL_SOCKET, PIPELINE_FILE, PLAN_FILE, RunDir, RunLock, STATE_FILE};
 use crate::service::{EVENT_STOP, EXIT_BAD_INPUT, Ipc, ServiceStats, control_service_name};
 use crate::transport::{TensorSubscriber, TransportError};
 
@@ -224,12 +224,15 @@ pub struct Supervisor {
     cleanups: Vec<String>,
     last_live: Instant,
     interrupted: bool,
+    /// The run's lock, held until the run's resources are gone ([`Self::finish`]).
+    lock: Option<RunLock>,
 }
 
 impl Supervisor {
     /// Prepares the run directory (pipeline, plan) and the supervisor's own ports.
     pub fn new(
         run: RunDir,
+        lock: RunLock,
         pipeline: Pipeline,
         plan: &TopicPlan,
         options: UpOptions,
@@ -286,6 +289,7 @@ impl Supervisor {
             cleanups: Vec::new(),
             last_live: Instant::now(),
             interrupted: false,
+            lock: Some(lock),
         })
     }
 
@@ -953,8 +957,9 @@ impl Supervisor {
 
     /// Removes what is left of the run in shared memory and iceoryx2's management directory.
     /// Called after the supervisor's own node is gone.
-    pub fn finish(self) -> RunDir {
+    pub fn finish(mut self) -> RunDir {
         let run = self.run.clone();
+        let _lock = self.lock.take();
         drop(self);
         for f in run_dir::shm_files(&run.shm_prefix()) {
             let _ = fs::remove_file(f);

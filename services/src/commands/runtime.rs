@@ -13,7 +13,7 @@ use crate::cli::{
     EvalArgs, ReplayArgs, ResumeArgs, RunSelect, ServiceArgs, StopArgs, SwapArgs, TopArgs, UpArgs,
 };
 use crate::plan::TopicPlan;
-use crate::run_dir::{self, RunDir, STATE_FILE};
+use crate::run_dir::{self, RunDir, RunLock, STATE_FILE};
 use crate::service::{self, Context, Ipc, ServiceStats};
 use crate::status_table;
 use crate::supervisor::{self, Request, RunState, ServiceState, Supervisor, UpOptions};
@@ -35,15 +35,20 @@ pub fn prepare_pipeline(args: &UpArgs) -> Result<Pipeline> {
         }
         pipeline.run.clips = Some(n);
     }
+    // Absolute, as the run keeps them: `mmsim resume` may be run from another directory.
+    let absolute =
+        |p: &PathBuf| std::path::absolute(p).with_context(|| format!("cannot resolve `{}`", p.display()));
     if let Some(dir) = &args.report {
-        pipeline.run.report = Some(dir.clone());
+        pipeline.run.report = Some(absolute(dir)?);
     }
     if let Some(dir) = &args.weights {
+        let dir = absolute(dir)?;
         for s in pipeline.services.iter_mut().filter(|s| s.kind == ServiceKind::Scorer) {
             s.weights = Some(dir.clone());
         }
     }
     if let Some(file) = &args.record {
+        let file = &absolute(file)?;
         // Its continuations too: a restarted recorder would number its file after theirs.
         if let Some(old) = crate::service::recorder::existing_files(file).first() {
             bail!(
@@ -84,12 +89,14 @@ pub fn run_pipeline_with(
     let geometry = crate::geometry::of_pipeline(&pipeline)?;
     let plan = TopicPlan::derive(&pipeline, geometry.as_ref())?;
     let run = RunDir::create(&run_dir::base_dir())?;
-    supervise_in(run, pipeline, &plan, quiet, started)
+    let lock = run.lock()?;
+    supervise_in(run, lock, pipeline, &plan, quiet, started)
 }
 
 /// Supervises `pipeline`'s services in `run` to the end of the run.
 fn supervise_in(
     run: RunDir,
+    lock: RunLock,
     pipeline: Pipeline,
     plan: &TopicPlan,
     quiet: bool,
@@ -99,7 +106,7 @@ fn supervise_in(
     let exe = std::env::current_exe().context("cannot find the running `mmsim` executable")?;
     let live = !quiet && std::io::IsTerminal::is_terminal(&std::io::stderr());
     let dir = run.clone();
-    let sup = Supervisor::new(run, pipeline, plan, UpOptions { exe, live })?;
+    let sup = Supervisor::new(run, lock, pipeline, plan, UpOptions { exe, live })?;
     started(&dir);
     let sup_state = run_supervisor(sup)?;
     let failed: Vec<_> = sup_state
@@ -109,7 +116,7 @@ fn supervise_in(
         .map(|s| s.name.as_str())
         .collect();
     eprintln!("{}", status_table::render_table(&sup_state));
-    if sup_state.interrupted {
+    if sup_state.interrupted && !multi_pass(&dir) {
         eprintln!("interrupted: `mmsim resume --run {}` goes on where it stopped", dir.path.display());
     }
     if failed.is_empty() {
@@ -127,41 +134,65 @@ fn supervise_in(
 /// next `F.N.mcap`; logs are appended to.
 pub fn resume(args: ResumeArgs) -> Result<ExitCode> {
     let run = select_run(&args.run)?;
-    if let Ok(state) = run.read_json::<RunState>(STATE_FILE) {
-        let processes = std::iter::once(("supervisor", Some(state.supervisor_pid)))
-            .chain(state.services.iter().map(|s| (s.instance.as_str(), s.pid)));
-        let live: Vec<String> = processes
-            .filter_map(|(name, pid)| pid.filter(|&p| mmsim_alive(p)).map(|p| format!("{name} (pid {p})")))
-            .collect();
-        if !live.is_empty() {
-            bail!(
-                "run `{}` still has live processes: {}; stop it (Ctrl-C where it runs) before resuming it",
-                run.path.display(),
-                live.join(", ")
-            );
+    let shown = run.path.display();
+    let lock = match run.lock() {
+        Err(run_dir::RunDirError::Locked(_)) => {
+            bail!("run `{shown}` is still running; stop it (Ctrl-C where it runs) before resuming it")
         }
+        other => other?,
+    };
+    let state: Option<RunState> = run.read_json(STATE_FILE).ok();
+    // Services of a supervisor that was killed hold no lock: they may still be streaming.
+    let orphans: Vec<String> = state
+        .iter()
+        .flat_map(|s| &s.services)
+        .filter_map(|s| s.pid.filter(|&p| runs_in(p, &run)).map(|p| format!("{} (pid {p})", s.instance)))
+        .collect();
+    if !orphans.is_empty() {
+        bail!(
+            "run `{shown}` has services its supervisor left running: {}; end them before resuming it",
+            orphans.join(", ")
+        );
     }
     let pipeline = run.pipeline()?;
-    if pipeline.services.iter().any(|s| s.enabled && s.kind == ServiceKind::Ingest && s.passes > 1) {
+    if multi_pass(&run) {
+        bail!("run `{shown}` streamed several passes for `mmsim robustness`: run that again instead");
+    }
+    if run.file("scores.json").exists() && !run.file(service::scorer::JOURNAL).exists() {
         bail!(
-            "run `{}` streamed several passes for `mmsim robustness`: run that again instead",
-            run.path.display()
+            "run `{shown}` has a `scores.json` but no `{}` (an mmsim before 2026-12-21 scored it); resuming would replace its scores: start a new run",
+            service::scorer::JOURNAL
         );
     }
     let geometry = crate::geometry::of_pipeline(&pipeline)?;
     let plan = TopicPlan::derive(&pipeline, geometry.as_ref())?;
-    run.reopen()?;
-    if let Some(scored) = service::scorer::scored_clips(&run)? {
-        let requeued = service::ingest::forget_unscored(&run, &scored)?;
-        tracing::info!(scored = scored.len(), requeued, "resuming run {}", run.id);
+    let requeued = match service::scorer::scored_clips(&run)? {
+        Some(scored) => service::ingest::forget_unscored(&run, &scored)?,
+        None => 0,
+    };
+    let ended_by_itself = state.as_ref().is_some_and(|s| !s.running && !s.interrupted);
+    let streamed_all =
+        run.read_json::<service::ingest::IngestReport>("ingest.json").is_ok_and(|r| r.passes_done >= 1);
+    if ended_by_itself && streamed_all && requeued == 0 {
+        bail!("run `{shown}` finished: every clip it streamed is scored, so there is nothing to resume");
     }
-    supervise_in(run, pipeline, &plan, args.quiet, |_| {}).map(|(code, _)| code)
+    run.reopen()?;
+    tracing::info!(requeued, "resuming run {}", run.id);
+    supervise_in(run, lock, pipeline, &plan, args.quiet, |_| {}).map(|(code, _)| code)
 }
 
-/// Whether `pid` is a live mmsim process (not another that took the pid of an ended one).
-fn mmsim_alive(pid: u32) -> bool {
+/// Whether `run` streamed several passes (a `mmsim robustness` run, which is not resumed).
+fn multi_pass(run: &RunDir) -> bool {
+    run.pipeline()
+        .is_ok_and(|p| p.services.iter().any(|s| s.enabled && s.kind == ServiceKind::Ingest && s.passes > 1))
+}
+
+/// Whether `pid` is a live process of `run`: its command line names the run's directory (by
+/// its id, whichever path led there); a process that took the pid of one that ended does not.
+fn runs_in(pid: u32, run: &RunDir) -> bool {
+    let needle = format!("/{}", run.id);
     std::fs::read(format!("/proc/{pid}/cmdline"))
-        .is_ok_and(|c| c.split(|&b| b == 0).next().is_some_and(|exe| exe.ends_with(b"mmsim")))
+        .is_ok_and(|c| c.split(|&b| b == 0).any(|arg| arg.ends_with(needle.as_bytes())))
 }
 
 pub fn replay(args: ReplayArgs) -> Result<ExitCode> {
@@ -230,7 +261,8 @@ pub fn ps(args: RunSelect) -> Result<ExitCode> {
             state.run_id,
             match (state.running, state.interrupted) {
                 (true, _) => "running",
-                (false, true) => "interrupted; `mmsim resume` goes on with it",
+                (false, true) if !multi_pass(&run) => "interrupted; `mmsim resume` goes on with it",
+                (false, true) => "interrupted",
                 (false, false) => "ended",
             },
             state.supervisor_pid

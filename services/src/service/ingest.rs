@@ -51,7 +51,6 @@ fn open_progress(ctx: &Context) -> Result<(Journal, IngestReport), ServiceError>
         report.clips = lines.iter().filter_map(|l| l.parse().ok()).collect();
         tracing::warn!(
             clips = report.clips.len(),
-            passes = report.passes_done,
             "an earlier ingest of this run streamed these; going on after them"
         );
     }
@@ -238,7 +237,10 @@ pub fn run(ctx: &Context) -> Result<(), ServiceError> {
     let done: BTreeSet<u64> = report.clips.iter().copied().collect();
     report.modalities = mask.iter().collect();
     let passes = ctx.config.passes.max(1) as u64;
-    'passes: for pass in (report.passes_done as u64)..passes {
+    // Every pass is walked: one an earlier ingest of this run finished has nothing left to
+    // stream (its `go` file exists), and one whose clips were put back by `mmsim resume` has.
+    report.passes_done = 0;
+    'passes: for pass in 0..passes {
         if passes > 1 {
             // Wait for the driver to arrange the encoders for this pass.
             let go = ctx.run.file(&format!("go-{pass}"));
@@ -302,7 +304,7 @@ pub fn run(ctx: &Context) -> Result<(), ServiceError> {
         if !interval.is_zero() && !wait_until(start + interval * todo.len() as u32) {
             break 'passes;
         }
-        report.passes_done += 1;
+        report.passes_done = pass as u32 + 1;
         ctx.run.write_json("ingest.json", &report)?;
     }
     end_streams(&mut outputs)?;

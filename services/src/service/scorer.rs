@@ -102,7 +102,7 @@ fn read_journal<T: serde::de::DeserializeOwned>(
         .map(|(i, l)| {
             serde_json::from_str(l).map_err(|e| {
                 ServiceError::Failed(format!(
-                    "{} line {}: not a scored clip's record ({e}); move the file aside to score the run afresh",
+                    "{} line {}: not a record of this journal ({e}); move the file aside to score the run afresh",
                     journal.path().display(),
                     i + 1
                 ))
@@ -123,7 +123,7 @@ pub fn scored_clips(run: &crate::run_dir::RunDir) -> Result<Option<BTreeSet<u64>
 
 pub fn run(ctx: &Context) -> Result<(), ServiceError> {
     let (journal, reports) = read_journal::<ClipReport>(&ctx.run, JOURNAL)?;
-    let (features, saved) = read_journal::<ClipFeatures>(&ctx.run, FEATURES)?;
+    let (features, _) = ctx.run.journal(FEATURES)?;
     if !reports.is_empty() {
         tracing::warn!(clips = reports.len(), "an earlier scorer of this run scored these; keeping them");
     }
@@ -140,7 +140,6 @@ pub fn run(ctx: &Context) -> Result<(), ServiceError> {
         context: BTreeMap::new(),
         scored: reports.iter().map(|r| r.scores.clip_id).collect(),
         strips: reports.len().min(crate::report::MAX_STRIPS),
-        reports,
         journal,
         features,
         ended: false,
@@ -151,13 +150,6 @@ pub fn run(ctx: &Context) -> Result<(), ServiceError> {
             ),
         },
     };
-    // Features are journalled before their clip's scores, so each scored clip has them.
-    let mut restored = BTreeSet::new();
-    for clip in saved.iter().filter(|c| scorer.scored.contains(&c.clip_id)) {
-        if restored.insert(clip.clip_id) {
-            scorer.perceptual.restore(clip);
-        }
-    }
     ctx.mark_ready()?;
     outputs.handshake()?;
     serve(&inputs, &mut outputs, &mut scorer)?;
@@ -171,8 +163,7 @@ struct Scorer<'c> {
     predicted: BTreeMap<u64, (Vec<u8>, TensorHeader)>,
     truth: BTreeMap<u64, Vec<u8>>,
     context: BTreeMap<u64, Vec<u8>>,
-    reports: Vec<ClipReport>,
-    /// The clips in `reports`.
+    /// The clips this run has scored (in the journal).
     scored: BTreeSet<u64>,
     journal: Journal,
     /// The journal of each scored clip's features for FVD.
@@ -255,18 +246,38 @@ impl Scorer<'_> {
             }
             self.journal.append(&serde_json::to_string(&report).expect("serializable"))?;
             self.scored.insert(clip);
-            self.reports.push(report);
         }
         Ok(())
     }
 
     fn finish(mut self, outputs: &mut Outputs) -> Result<(), ServiceError> {
-        let clips: Vec<ClipScores> = self.reports.iter().map(|r| r.scores.clone()).collect();
+        // The journals are the record of the run: they hold what earlier scorers of the run
+        // scored, and what one swapped in beside this one did.
+        let mut seen = BTreeSet::new();
+        let (_, mut reports) = read_journal::<ClipReport>(&self.ctx.run, JOURNAL)?;
+        reports.retain(|r| seen.insert(r.scores.clip_id));
+        self.scored = seen;
+        let (_, mut features) = read_journal::<ClipFeatures>(&self.ctx.run, FEATURES)?;
+        let mut with_features = BTreeSet::new();
+        features.retain(|f| self.scored.contains(&f.clip_id) && with_features.insert(f.clip_id));
+        self.perceptual.clear_features();
+        for f in &features {
+            self.perceptual.restore(f);
+        }
+        let clips: Vec<ClipScores> = reports.iter().map(|r| r.scores.clone()).collect();
         let mut summary = model::metrics::summarize(&clips);
         summary.fvd = self.perceptual.fvd();
         summary.notes = std::mem::take(&mut self.perceptual.notes);
-        if !self.predicted.is_empty() {
-            let ids: Vec<String> = self.predicted.keys().map(u64::to_string).collect();
+        if summary.fvd.is_some() && features.len() < reports.len() {
+            summary.notes.push(format!(
+                "FVD leaves out {} scored clip(s) whose I3D features were not saved (the scorer ended between its two journals)",
+                reports.len() - features.len()
+            ));
+        }
+        let unmatched: Vec<String> =
+            self.predicted.keys().filter(|c| !self.scored.contains(c)).map(u64::to_string).collect();
+        if !unmatched.is_empty() {
+            let ids = unmatched;
             summary.notes.push(format!(
                 "{} predicted clip(s) had no true frames by the end of the stream and are not scored: {}",
                 ids.len(),
@@ -282,7 +293,7 @@ impl Scorer<'_> {
                 ids.join(", ")
             ));
         }
-        let file = ScoresFile { clips: self.reports.clone(), summary: summary.clone() };
+        let file = ScoresFile { clips: reports, summary: summary.clone() };
         self.ctx.run.write_json("scores.json", &file)?;
         if let Some(dir) = &self.ctx.pipeline.run.report {
             crate::report::write_report(dir, &file, &self.ctx.pipeline)
