@@ -447,13 +447,21 @@ fn an_interrupted_run_resumes_where_it_stopped() {
 fn a_resumed_run_streams_again_the_clips_that_were_never_scored() {
     let f = fixture();
     let s = Scratch::new();
+    // No watchdog: the frozen sampler is to stay frozen, not be killed and restarted.
     let text = pipeline(f, "\"fast\"", "on-failure", "")
-        .replace("deadline_ms = 600", "deadline_ms = 600\nstall_timeout_ms = 300");
+        .replace("deadline_ms = 600", "deadline_ms = 600\nstall_timeout_ms = 300")
+        .replace("hang_timeout_ms = 30000", "hang_timeout_ms = 0");
     let p = s.write("pipeline.toml", &text);
     let mut up = s.up(&p, &["--clips", "12"]);
     let state = s.wait_state(Duration::from_secs(120), |st| pid_of(st, "sampler").is_some());
-    signal(pid_of(&state, "sampler").unwrap(), Signal::SIGSTOP);
     let run = s.run_dir();
+    // Frozen once it has attached its inputs, so that its full buffers are passed by.
+    let deadline = std::time::Instant::now() + Duration::from_secs(120);
+    while !run.join("ready/sampler").exists() {
+        assert!(std::time::Instant::now() < deadline, "the sampler never got ready:\n{}", s.up_log());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    signal(pid_of(&state, "sampler").unwrap(), Signal::SIGSTOP);
     let deadline = std::time::Instant::now() + Duration::from_secs(120);
     while s.run_json_opt("ingest.json").is_none_or(|r| r["passes_done"] != 1) {
         assert!(std::time::Instant::now() < deadline, "ingest did not finish its pass:\n{}", s.up_log());
@@ -461,8 +469,16 @@ fn a_resumed_run_streams_again_the_clips_that_were_never_scored() {
     }
     signal(up.id() as i32, Signal::SIGINT);
     wait_child(&mut up, Duration::from_secs(60), || s.up_log());
+    assert_eq!(service(&s.state().unwrap(), "sampler")["restarts"], 0, "frozen, not restarted");
     let first = scored_ids(&scores(&s));
     assert!(first.len() < 12, "{first:?}");
+    // The resumed run keeps the run's pipeline: give it back the default stall timeout, so a
+    // busy machine's sampler is not passed by again.
+    let stored = run.join("pipeline.json");
+    let mut stored_pipeline: Value =
+        serde_json::from_str(&std::fs::read_to_string(&stored).unwrap()).unwrap();
+    stored_pipeline["run"]["stall_timeout_ms"] = 10_000.into();
+    std::fs::write(&stored, serde_json::to_string(&stored_pipeline).unwrap()).unwrap();
     let run_arg = run.to_str().unwrap();
     let (status, said) =
         s.run_logged(&["resume", "--run", run_arg, "--quiet"], "resume", Duration::from_secs(180));

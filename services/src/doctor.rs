@@ -205,7 +205,9 @@ fn check_stale(base: &Path, fix: bool) -> Vec<Finding> {
             }
             let Ok(run) = RunDir::open(&path) else { continue };
             let state: Option<RunState> = run.read_json(STATE_FILE).ok();
-            let alive = state.as_ref().is_some_and(|s| s.running && pid_alive(s.supervisor_pid));
+            // A supervisor holds its run's lock (one starting a resumed run has no state yet).
+            let locked = matches!(run.lock(), Err(crate::run_dir::RunDirError::Locked(_)));
+            let alive = locked || state.as_ref().is_some_and(|s| s.running && pid_alive(s.supervisor_pid));
             if alive {
                 live_prefixes.push(run.shm_prefix());
                 continue;

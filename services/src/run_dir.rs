@@ -82,6 +82,17 @@ impl RunDir {
         Ok(Self { path, id })
     }
 
+    /// The whole lines of the run's journal `name` (none if it does not exist), read without
+    /// touching the file: a last line being written by a live process is left out.
+    pub fn journal_lines(&self, name: &str) -> Result<Vec<String>, RunDirError> {
+        let path = self.file(name);
+        match fs::read_to_string(&path) {
+            Ok(text) => Ok(whole_lines(&text).lines().map(str::to_string).collect()),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Vec::new()),
+            Err(e) => Err(RunDirError::Io(path, e)),
+        }
+    }
+
     /// Takes the run's lock, which its supervisor holds for as long as it lives; fails with
     /// [`RunDirError::Locked`] while another process holds it.
     pub fn lock(&self) -> Result<RunLock, RunDirError> {

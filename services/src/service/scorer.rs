@@ -90,26 +90,25 @@ pub const JOURNAL: &str = "scores.jsonl";
 /// Each scored clip's I3D features (for FVD), a JSON line each, in the run directory.
 const FEATURES: &str = "fvd-features.jsonl";
 
-/// The journal `name`, with the records an earlier scorer of this run wrote to it.
-fn read_journal<T: serde::de::DeserializeOwned>(
+/// The records of the run's journal `name`.
+fn parse_journal<T: serde::de::DeserializeOwned>(
     run: &crate::run_dir::RunDir,
     name: &str,
-) -> Result<(Journal, Vec<T>), ServiceError> {
-    let (journal, lines) = run.journal(name)?;
-    let records = lines
+) -> Result<Vec<T>, ServiceError> {
+    let lines = run.journal_lines(name)?;
+    lines
         .iter()
         .enumerate()
         .map(|(i, l)| {
             serde_json::from_str(l).map_err(|e| {
                 ServiceError::Failed(format!(
                     "{} line {}: not a record of this journal ({e}); move the file aside to score the run afresh",
-                    journal.path().display(),
+                    run.file(name).display(),
                     i + 1
                 ))
             })
         })
-        .collect::<Result<Vec<T>, _>>()?;
-    Ok((journal, records))
+        .collect()
 }
 
 /// The clips a run's scorer has scored, from its journal (`None` where it has none).
@@ -117,13 +116,15 @@ pub fn scored_clips(run: &crate::run_dir::RunDir) -> Result<Option<BTreeSet<u64>
     if !run.file(JOURNAL).exists() {
         return Ok(None);
     }
-    let (_, reports) = read_journal::<ClipReport>(run, JOURNAL)?;
+    let reports = parse_journal::<ClipReport>(run, JOURNAL)?;
     Ok(Some(reports.iter().map(|r| r.scores.clip_id).collect()))
 }
 
 pub fn run(ctx: &Context) -> Result<(), ServiceError> {
-    let (journal, reports) = read_journal::<ClipReport>(&ctx.run, JOURNAL)?;
+    // (Opened before they are read, so that a cut last line is cut back first.)
+    let (journal, _) = ctx.run.journal(JOURNAL)?;
     let (features, _) = ctx.run.journal(FEATURES)?;
+    let reports = parse_journal::<ClipReport>(&ctx.run, JOURNAL)?;
     if !reports.is_empty() {
         tracing::warn!(clips = reports.len(), "an earlier scorer of this run scored these; keeping them");
     }
@@ -254,10 +255,10 @@ impl Scorer<'_> {
         // The journals are the record of the run: they hold what earlier scorers of the run
         // scored, and what one swapped in beside this one did.
         let mut seen = BTreeSet::new();
-        let (_, mut reports) = read_journal::<ClipReport>(&self.ctx.run, JOURNAL)?;
+        let mut reports = parse_journal::<ClipReport>(&self.ctx.run, JOURNAL)?;
         reports.retain(|r| seen.insert(r.scores.clip_id));
         self.scored = seen;
-        let (_, mut features) = read_journal::<ClipFeatures>(&self.ctx.run, FEATURES)?;
+        let mut features = parse_journal::<ClipFeatures>(&self.ctx.run, FEATURES)?;
         let mut with_features = BTreeSet::new();
         features.retain(|f| self.scored.contains(&f.clip_id) && with_features.insert(f.clip_id));
         self.perceptual.clear_features();
