@@ -258,7 +258,20 @@ impl Scorer<'_> {
         let mut reports = parse_journal::<ClipReport>(&self.ctx.run, JOURNAL)?;
         reports.retain(|r| seen.insert(r.scores.clip_id));
         self.scored = seen;
-        let mut features = parse_journal::<ClipFeatures>(&self.ctx.run, FEATURES)?;
+        // A features line that does not read costs FVD that clip (noted below), not the run's
+        // scores.
+        let mut features: Vec<ClipFeatures> = self
+            .ctx
+            .run
+            .journal_lines(FEATURES)?
+            .iter()
+            .enumerate()
+            .filter_map(|(i, l)| {
+                serde_json::from_str(l)
+                    .inspect_err(|e| tracing::warn!("{FEATURES} line {}: not a clip's features ({e})", i + 1))
+                    .ok()
+            })
+            .collect();
         let mut with_features = BTreeSet::new();
         features.retain(|f| self.scored.contains(&f.clip_id) && with_features.insert(f.clip_id));
         self.perceptual.clear_features();
@@ -271,7 +284,7 @@ impl Scorer<'_> {
         summary.notes = std::mem::take(&mut self.perceptual.notes);
         if summary.fvd.is_some() && features.len() < reports.len() {
             summary.notes.push(format!(
-                "FVD leaves out {} scored clip(s) whose I3D features were not saved (the scorer ended between its two journals)",
+                "FVD leaves out {} scored clip(s) whose I3D features were not saved or do not read back (`{FEATURES}`)",
                 reports.len() - features.len()
             ));
         }
