@@ -85,12 +85,14 @@ impl RunDir {
     /// The whole lines of the run's journal `name` (none if it does not exist), read without
     /// touching the file: a last line being written by a live process is left out.
     pub fn journal_lines(&self, name: &str) -> Result<Vec<String>, RunDirError> {
-        let path = self.file(name);
-        match fs::read_to_string(&path) {
-            Ok(text) => Ok(whole_lines(&text).lines().map(str::to_string).collect()),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Vec::new()),
-            Err(e) => Err(RunDirError::Io(path, e)),
-        }
+        let text = read_if_exists(&self.file(name))?;
+        Ok(whole_lines(&text).lines().map(str::to_string).collect())
+    }
+
+    /// Replaces the run's journal `name` with `lines`, at once (see [`write_atomic`]).
+    pub fn replace_journal(&self, name: &str, lines: &[&str]) -> Result<(), RunDirError> {
+        let text: String = lines.iter().map(|l| format!("{l}\n")).collect();
+        write_atomic(&self.file(name), text.as_bytes())
     }
 
     /// Takes the run's lock, which its supervisor holds for as long as it lives; fails with
@@ -206,14 +208,19 @@ fn whole_lines(text: &str) -> &str {
     &text[..text.rfind('\n').map_or(0, |i| i + 1)]
 }
 
+/// The text of `path`, empty where it does not exist.
+fn read_if_exists(path: &Path) -> Result<String, RunDirError> {
+    match fs::read_to_string(path) {
+        Ok(text) => Ok(text),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(String::new()),
+        Err(e) => Err(RunDirError::Io(path.to_path_buf(), e)),
+    }
+}
+
 impl Journal {
     fn open(path: PathBuf) -> Result<(Self, Vec<String>), RunDirError> {
         let io = |e| RunDirError::Io(path.clone(), e);
-        let text = match fs::read_to_string(&path) {
-            Ok(text) => text,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => String::new(),
-            Err(e) => return Err(io(e)),
-        };
+        let text = read_if_exists(&path)?;
         let file = fs::OpenOptions::new().create(true).append(true).open(&path).map_err(io)?;
         let whole = whole_lines(&text);
         if whole.len() < text.len() {
@@ -240,10 +247,15 @@ impl Journal {
 /// Writes `value` as JSON to `path` through a temporary file and a rename, so a reader never
 /// sees half a file.
 pub fn write_json_atomic<T: Serialize>(path: &Path, value: &T) -> Result<(), RunDirError> {
+    write_atomic(path, &serde_json::to_vec_pretty(value).expect("serializable"))
+}
+
+/// Writes `bytes` to `path` through a temporary file and a rename.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), RunDirError> {
     let io = |e| RunDirError::Io(path.to_path_buf(), e);
     let tmp = path.with_extension("tmp");
     let mut f = fs::File::create(&tmp).map_err(io)?;
-    f.write_all(&serde_json::to_vec_pretty(value).expect("serializable")).map_err(io)?;
+    f.write_all(bytes).map_err(io)?;
     f.sync_all().map_err(io)?;
     fs::rename(&tmp, path).map_err(io)
 }

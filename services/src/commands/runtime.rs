@@ -106,6 +106,7 @@ fn supervise_in(
     let exe = std::env::current_exe().context("cannot find the running `mmsim` executable")?;
     let live = !quiet && std::io::IsTerminal::is_terminal(&std::io::stderr());
     let dir = run.clone();
+    let resumable = !multi_pass(&pipeline);
     let sup = Supervisor::new(run, lock, pipeline, plan, UpOptions { exe, live })?;
     started(&dir);
     let sup_state = run_supervisor(sup)?;
@@ -116,7 +117,7 @@ fn supervise_in(
         .map(|s| s.name.as_str())
         .collect();
     eprintln!("{}", status_table::render_table(&sup_state));
-    if sup_state.interrupted && !multi_pass(&dir) {
+    if sup_state.interrupted && resumable {
         eprintln!("interrupted: `mmsim resume --run {}` goes on where it stopped", dir.path.display());
     }
     if failed.is_empty() {
@@ -155,7 +156,7 @@ pub fn resume(args: ResumeArgs) -> Result<ExitCode> {
         );
     }
     let pipeline = run.pipeline()?;
-    if multi_pass(&run) {
+    if multi_pass(&pipeline) {
         bail!("run `{shown}` streamed several passes for `mmsim robustness`: run that again instead");
     }
     if run.file("scores.json").exists() && !run.file(service::scorer::JOURNAL).exists() {
@@ -181,10 +182,9 @@ pub fn resume(args: ResumeArgs) -> Result<ExitCode> {
     supervise_in(run, lock, pipeline, &plan, args.quiet, |_| {}).map(|(code, _)| code)
 }
 
-/// Whether `run` streamed several passes (a `mmsim robustness` run, which is not resumed).
-fn multi_pass(run: &RunDir) -> bool {
-    run.pipeline()
-        .is_ok_and(|p| p.services.iter().any(|s| s.enabled && s.kind == ServiceKind::Ingest && s.passes > 1))
+/// Whether `pipeline` streams several passes (a `mmsim robustness` run, which is not resumed).
+fn multi_pass(pipeline: &Pipeline) -> bool {
+    pipeline.services.iter().any(|s| s.enabled && s.kind == ServiceKind::Ingest && s.passes > 1)
 }
 
 /// Whether `pid` is a live process of `run`: its command line names the run's directory (by
@@ -261,7 +261,9 @@ pub fn ps(args: RunSelect) -> Result<ExitCode> {
             state.run_id,
             match (state.running, state.interrupted) {
                 (true, _) => "running",
-                (false, true) if !multi_pass(&run) => "interrupted; `mmsim resume` goes on with it",
+                (false, true) if !run.pipeline().is_ok_and(|p| multi_pass(&p)) => {
+                    "interrupted; `mmsim resume` goes on with it"
+                }
                 (false, true) => "interrupted",
                 (false, false) => "ended",
             },

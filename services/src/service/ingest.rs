@@ -63,15 +63,10 @@ pub fn forget_unscored(run: &crate::run_dir::RunDir, scored: &BTreeSet<u64>) -> 
     if !run.file(PROGRESS).exists() {
         return Ok(0);
     }
-    let (journal, lines) = run.journal(PROGRESS)?;
-    drop(journal);
-    let keep: Vec<&String> = lines.iter().filter(|l| l.parse().is_ok_and(|c| scored.contains(&c))).collect();
-    let text: String = keep.iter().map(|l| format!("{l}\n")).collect();
-    let path = run.file(PROGRESS);
-    let tmp = path.with_extension("tmp");
-    let fail = |e: std::io::Error| ServiceError::Failed(format!("{}: {e}", path.display()));
-    std::fs::write(&tmp, text).map_err(fail)?;
-    std::fs::rename(&tmp, &path).map_err(fail)?;
+    let lines = run.journal_lines(PROGRESS)?;
+    let keep: Vec<&str> =
+        lines.iter().map(String::as_str).filter(|l| l.parse().is_ok_and(|c| scored.contains(&c))).collect();
+    run.replace_journal(PROGRESS, &keep)?;
     Ok(lines.len() - keep.len())
 }
 

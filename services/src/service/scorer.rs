@@ -90,12 +90,12 @@ pub const JOURNAL: &str = "scores.jsonl";
 /// Each scored clip's I3D features (for FVD), a JSON line each, in the run directory.
 const FEATURES: &str = "fvd-features.jsonl";
 
-/// The records of the run's journal `name`.
+/// The records in `lines` of the run's journal `name`.
 fn parse_journal<T: serde::de::DeserializeOwned>(
     run: &crate::run_dir::RunDir,
     name: &str,
+    lines: &[String],
 ) -> Result<Vec<T>, ServiceError> {
-    let lines = run.journal_lines(name)?;
     lines
         .iter()
         .enumerate()
@@ -116,15 +116,14 @@ pub fn scored_clips(run: &crate::run_dir::RunDir) -> Result<Option<BTreeSet<u64>
     if !run.file(JOURNAL).exists() {
         return Ok(None);
     }
-    let reports = parse_journal::<ClipReport>(run, JOURNAL)?;
+    let reports = parse_journal::<ClipReport>(run, JOURNAL, &run.journal_lines(JOURNAL)?)?;
     Ok(Some(reports.iter().map(|r| r.scores.clip_id).collect()))
 }
 
 pub fn run(ctx: &Context) -> Result<(), ServiceError> {
-    // (Opened before they are read, so that a cut last line is cut back first.)
-    let (journal, _) = ctx.run.journal(JOURNAL)?;
+    let (journal, lines) = ctx.run.journal(JOURNAL)?;
     let (features, _) = ctx.run.journal(FEATURES)?;
-    let reports = parse_journal::<ClipReport>(&ctx.run, JOURNAL)?;
+    let reports = parse_journal::<ClipReport>(&ctx.run, JOURNAL, &lines)?;
     if !reports.is_empty() {
         tracing::warn!(clips = reports.len(), "an earlier scorer of this run scored these; keeping them");
     }
@@ -255,7 +254,8 @@ impl Scorer<'_> {
         // The journals are the record of the run: they hold what earlier scorers of the run
         // scored, and what one swapped in beside this one did.
         let mut seen = BTreeSet::new();
-        let mut reports = parse_journal::<ClipReport>(&self.ctx.run, JOURNAL)?;
+        let mut reports =
+            parse_journal::<ClipReport>(&self.ctx.run, JOURNAL, &self.ctx.run.journal_lines(JOURNAL)?)?;
         reports.retain(|r| seen.insert(r.scores.clip_id));
         self.scored = seen;
         // A features line that does not read costs FVD that clip (noted below), not the run's
@@ -288,17 +288,16 @@ impl Scorer<'_> {
                 reports.len() - features.len()
             ));
         }
-        let unmatched: Vec<String> =
+        let ids: Vec<String> =
             self.predicted.keys().filter(|c| !self.scored.contains(c)).map(u64::to_string).collect();
-        if !unmatched.is_empty() {
-            let ids = unmatched;
+        if !ids.is_empty() {
             summary.notes.push(format!(
                 "{} predicted clip(s) had no true frames by the end of the stream and are not scored: {}",
                 ids.len(),
                 ids.join(", ")
             ));
         }
-        let lost = self.never_predicted();
+        let lost = self.never_predicted()?;
         if !lost.is_empty() {
             let ids: Vec<String> = lost.iter().map(u64::to_string).collect();
             summary.notes.push(format!(
@@ -320,13 +319,20 @@ impl Scorer<'_> {
 }
 
 impl Scorer<'_> {
-    /// The clips ingest's journal lists that were neither scored nor predicted.
-    fn never_predicted(&self) -> Vec<u64> {
-        let Ok(text) = std::fs::read_to_string(self.ctx.run.file(super::ingest::PROGRESS)) else {
-            return Vec::new(); // a replay, or no ingest in this run
-        };
-        let streamed: BTreeSet<u64> = text.lines().filter_map(|l| l.parse().ok()).collect();
-        streamed.into_iter().filter(|c| !self.scored.contains(c) && !self.predicted.contains_key(c)).collect()
+    /// The clips ingest's journal lists that were neither scored nor predicted (none for a
+    /// replay, or a run without ingest: it has no journal).
+    fn never_predicted(&self) -> Result<Vec<u64>, ServiceError> {
+        let streamed: BTreeSet<u64> = self
+            .ctx
+            .run
+            .journal_lines(super::ingest::PROGRESS)?
+            .iter()
+            .filter_map(|l| l.parse().ok())
+            .collect();
+        Ok(streamed
+            .into_iter()
+            .filter(|c| !self.scored.contains(c) && !self.predicted.contains_key(c))
+            .collect())
     }
 }
 
