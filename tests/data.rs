@@ -165,6 +165,84 @@ fn prepare_splits_by_subject_and_normalizes_with_training_statistics_only() {
     assert!(String::from_utf8_lossy(&o.stdout).contains("read back with finite features"));
 }
 
+/// `--split-by time`: every subject trains on the start of its recording, validates on the next
+/// part and is tested on the end, and no frame is in two splits.
+#[test]
+fn prepare_by_time_holds_out_the_end_of_every_recording() {
+    let (s, dir) = world();
+    let out = s.path("clips-by-time.h5");
+    let o = s
+        .cmd(&[
+            "prepare",
+            "--dir",
+            dir.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--size",
+            "16",
+            "--split-by",
+            "time",
+            "--val-share",
+            "0.2",
+            "--test-share",
+            "0.25",
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let f = hdf5::File::open(&out).unwrap();
+    let subject: Vec<u32> = f.dataset("subject").unwrap().read_raw().unwrap();
+    let split: Vec<u8> = f.dataset("split").unwrap().read_raw().unwrap();
+    let start: Vec<f64> = f.dataset("start_time_s").unwrap().read_raw().unwrap();
+    let frames = |n: &str| f.attr(n).unwrap().read_scalar::<u64>().unwrap() as f64;
+    let fps = f.attr("fps").unwrap().read_scalar::<f64>().unwrap();
+    let clip_s = (frames("history") + frames("horizon") - 1.0) / fps;
+    // A recording whose end is outside every usable activity has no clip there, so not every
+    // subject reaches every split; most do, and none has a clip that runs into the next split.
+    let mut tested = 0;
+    for sub in 0..6u32 {
+        let span = |p: u8| {
+            let t: Vec<f64> =
+                (0..split.len()).filter(|&i| subject[i] == sub && split[i] == p).map(|i| start[i]).collect();
+            let first = t.iter().copied().reduce(f64::min)?;
+            Some((first, t.iter().copied().fold(first, f64::max)))
+        };
+        let (train, val, test) = (span(0).expect("every subject trains"), span(1), span(2));
+        for (name, later) in [("validation", val), ("test", test)] {
+            if let Some(later) = later {
+                assert!(
+                    train.1 + clip_s < later.0,
+                    "subject {sub}: training clips run into {name}: {train:?} {later:?}"
+                );
+            }
+        }
+        if let (Some(val), Some(test)) = (val, test) {
+            assert!(
+                val.1 + clip_s < test.0,
+                "subject {sub}: validation clips run into test: {val:?} {test:?}"
+            );
+        }
+        tested += test.is_some() as usize;
+    }
+    assert!(tested >= 4, "only {tested} of 6 subjects have test clips");
+    // Shares that leave nothing to train on are refused.
+    let o = s
+        .cmd(&[
+            "prepare",
+            "--dir",
+            dir.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--split-by",
+            "time",
+        ])
+        .args(["--val-share", "0.5", "--test-share", "0.5"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("together under 1"), "{err}");
+}
+
 /// Runs prepare on a damaged copy and returns its error text.
 fn rejected(s: &Scratch, rec: &Path, video: &Path) -> String {
     let out = prepare(s, rec, video, s.path("bad.h5").to_str().unwrap());

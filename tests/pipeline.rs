@@ -998,7 +998,10 @@ fn a_robustness_pass_whose_sampler_fails_for_good_ends_the_study_with_its_name()
 /// the sensors give 1.07x the masked net's MSE at 1000 steps and 1.29x at 3000; body pose alone
 /// gives 1.00x, and z-scoring each recording by its own statistics 1.05x (same section).
 /// With 22 training subjects instead of 4 the harm goes but no gain comes: 0.98x at 1000 steps
-/// (within its interval) and 0.99x at 3000 ("More subjects").
+/// (within its interval) and 0.99x at 3000 ("More subjects"). Nor is it only new subjects: held
+/// out in time instead (`prepare --split-by time`), the last seconds of the training subjects'
+/// recordings sample 0.99x with the sensors, while the clips the net trained on sample 0.85x
+/// ("Held-out clips of the training subjects").
 #[test]
 #[ignore = "fails today: its recipe gave a held-out MSE of 0.00554 with sensors against 0.00556 without (2026-12-17); run with --ignored (11 minutes)"]
 fn a_briefly_trained_model_beats_its_no_action_baseline_on_the_held_out_subject() {

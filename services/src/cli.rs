@@ -288,12 +288,29 @@ pub struct PrepareArgs {
     /// Clock frames between clip starts
     #[arg(long, default_value_t = 4)]
     pub stride: usize,
-    /// Subjects held out for testing
+    /// Hold out whole subjects (the paper's protocol) or the end of every recording
+    #[arg(long, value_enum, default_value_t = SplitBy::Subject)]
+    pub split_by: SplitBy,
+    /// Subjects held out for testing (`--split-by subject`)
     #[arg(long, value_delimiter = ',', default_value = "5")]
     pub test_subjects: Vec<u32>,
-    /// Subjects held out for validation
+    /// Subjects held out for validation (`--split-by subject`)
     #[arg(long, value_delimiter = ',', default_value = "4")]
     pub val_subjects: Vec<u32>,
+    /// Share of each recording's span, before the test share, that validates (`--split-by time`)
+    #[arg(long, default_value_t = 0.15)]
+    pub val_share: f64,
+    /// Share at the end of each recording's span that tests (`--split-by time`)
+    #[arg(long, default_value_t = 0.15)]
+    pub test_share: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum SplitBy {
+    /// Test and validation subjects never train
+    Subject,
+    /// Every subject trains on the start of its recordings and is tested on their end
+    Time,
 }
 
 #[derive(Debug, Args)]

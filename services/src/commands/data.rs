@@ -6,7 +6,7 @@ use std::process::ExitCode;
 use anyhow::{Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::cli::{InspectArgs, PrepareArgs, SynthArgs};
+use crate::cli::{InspectArgs, PrepareArgs, SplitBy, SynthArgs};
 use crate::data::{self, clips::SplitRule, prepare::Source};
 
 pub fn bar(len: u64, what: &str) -> ProgressBar {
@@ -104,11 +104,22 @@ pub fn prepare(args: PrepareArgs) -> Result<ExitCode> {
         history: args.history,
         horizon: args.horizon,
         stride: args.stride,
-        split: SplitRule {
-            test_subjects: args.test_subjects.clone(),
-            val_subjects: args.val_subjects.clone(),
+        split: match args.split_by {
+            SplitBy::Subject => SplitRule::Subject {
+                test_subjects: args.test_subjects.clone(),
+                val_subjects: args.val_subjects.clone(),
+            },
+            SplitBy::Time => SplitRule::Time { val: args.val_share, test: args.test_share },
         },
     };
+    let shares = [args.val_share, args.test_share];
+    if shares.iter().any(|s| !(0.0..1.0).contains(s)) || shares.iter().sum::<f64>() >= 1.0 {
+        bail!(
+            "`--val-share {}` and `--test-share {}`: expected each in [0, 1) and together under 1, so something trains",
+            args.val_share,
+            args.test_share
+        );
+    }
     if opts.size < 8 || opts.fps <= 0.0 || opts.history == 0 || opts.horizon == 0 || opts.stride == 0 {
         bail!("`--size` must be at least 8 and `--fps`, `--history`, `--horizon`, `--stride` positive");
     }

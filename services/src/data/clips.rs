@@ -44,28 +44,53 @@ impl Split {
     }
 }
 
-/// The deterministic split by subject: held-out test and validation subjects, the rest train.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-pub struct SplitRule {
-    pub test_subjects: Vec<u32>,
-    pub val_subjects: Vec<u32>,
+/// How clips are divided into training, validation and test: deterministic, written into the
+/// dataset's `split_rule` attribute.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "by", rename_all = "lowercase")]
+pub enum SplitRule {
+    /// Held-out test and validation subjects, the rest train: the paper's protocol.
+    Subject { test_subjects: Vec<u32>, val_subjects: Vec<u32> },
+    /// Every recording in time: its first part trains, the next `val` share of its span
+    /// validates and the last `test` share tests. A clip that crosses a boundary is dropped, so
+    /// no frame is in two splits.
+    Time { val: f64, test: f64 },
 }
 
 impl Default for SplitRule {
     /// Subject 5 is the paper's test subject; subject 4 validates.
     fn default() -> Self {
-        Self { test_subjects: vec![5], val_subjects: vec![4] }
+        Self::Subject { test_subjects: vec![5], val_subjects: vec![4] }
     }
 }
 
 impl SplitRule {
-    pub fn of(&self, subject: u32) -> Split {
-        if self.test_subjects.contains(&subject) {
-            Split::Test
-        } else if self.val_subjects.contains(&subject) {
-            Split::Val
-        } else {
-            Split::Train
+    /// The split of a clip of `subject` covering `clip` (first and last frame times) in a
+    /// recording whose clock covers `recording`; `None` for a clip across a time boundary.
+    pub fn of(&self, subject: u32, clip: (f64, f64), recording: (f64, f64)) -> Option<Split> {
+        match self {
+            Self::Subject { test_subjects, val_subjects } => Some(if test_subjects.contains(&subject) {
+                Split::Test
+            } else if val_subjects.contains(&subject) {
+                Split::Val
+            } else {
+                Split::Train
+            }),
+            Self::Time { val, test } => {
+                let span = recording.1 - recording.0;
+                let val_from = recording.0 + (1.0 - val - test) * span;
+                let test_from = recording.0 + (1.0 - test) * span;
+                let within = |from: f64, to: f64| clip.0 >= from && clip.1 < to;
+                if within(f64::NEG_INFINITY, val_from) {
+                    Some(Split::Train)
+                } else if within(val_from, test_from) {
+                    Some(Split::Val)
+                } else if within(test_from, f64::INFINITY) {
+                    Some(Split::Test)
+                } else {
+                    None
+                }
+            }
         }
     }
 }
@@ -196,7 +221,7 @@ fn write_at(
     if train.is_empty() {
         return Err(DataError::Invalid {
             file: path.into(),
-            message: format!("no training clips: every subject is held out by {rule:?}"),
+            message: format!("no training clips: the split {rule:?} leaves none to train on"),
         });
     }
     let mut stats = BTreeMap::new();
@@ -528,5 +553,26 @@ impl ClipDataset {
             self.stats[m].apply(v);
         }
         Ok(c)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_time_split_holds_out_the_end_of_a_recording_and_drops_clips_across_a_boundary() {
+        let rule = SplitRule::Time { val: 0.2, test: 0.2 };
+        let recording = (100.0, 200.0);
+        let of = |clip| rule.of(3, clip, recording);
+        assert_eq!(of((100.0, 110.0)), Some(Split::Train));
+        assert_eq!(of((161.0, 170.0)), Some(Split::Val));
+        assert_eq!(of((181.0, 200.0)), Some(Split::Test));
+        assert_eq!(of((155.0, 165.0)), None, "across train and val");
+        assert_eq!(of((175.0, 185.0)), None, "across val and test");
+        // By subject, time does not matter.
+        let by_subject = SplitRule::default();
+        let of = |subject| by_subject.of(subject, (155.0, 165.0), recording);
+        assert_eq!((of(5), of(4), of(1)), (Some(Split::Test), Some(Split::Val), Some(Split::Train)));
     }
 }

@@ -4,7 +4,8 @@
 //! camera's frames nearest a uniform grid at `fps`, timed by
 //! `eye-tracking-video-world/frame_timestamp`), every modality resampled at those frames, the
 //! frames decoded (centre crop, area resize), and clips of `history + horizon` clock frames with
-//! a stride inside each activity. Then the split by subject and the training statistics.
+//! a stride inside each activity. Then the split (by subject, or each recording by time) and the
+//! training statistics.
 //! A recording none of whose activities is usable (every one rated Bad or Maybe, say) adds no
 //! clip and is named in the summary; only if no recording has one is that an error.
 
@@ -194,7 +195,7 @@ pub fn prepare(
         }
 
         // Clips inside each activity, where every modality and every frame is there.
-        let split = opts.split.of(src.subject);
+        let span = (times.first().copied().unwrap_or(0.0), times.last().copied().unwrap_or(0.0));
         for seg in &segments {
             let inside: Vec<usize> =
                 (0..clock.len()).filter(|&p| times[p] >= seg.start && times[p] <= seg.end).collect();
@@ -207,7 +208,11 @@ pub fn prepare(
                 let complete = window
                     .iter()
                     .all(|&p| frames[p].is_some() && per_modality.values().all(|v| v[p].is_some()));
-                if contiguous && complete {
+                let split = opts.split.of(src.subject, (stamps[0], stamps[t - 1]), span);
+                if let Some(split) = split
+                    && contiguous
+                    && complete
+                {
                     let mut signals = BTreeMap::new();
                     for (m, v) in &per_modality {
                         signals.insert(
