@@ -9,6 +9,9 @@
 //! - Text: a learned embedding of the activity, or a fixed table loaded from a file; it has no
 //!   decoder (nothing to reconstruct).
 //! - Projection: MLP `[in, 512, 768, d]`, GELU, batch norm after the first layer.
+//! - A paired sensor is one modality: both hands' poses, both arms' EMG and both gloves' maps go
+//!   into one expert, as the paper's tables remove a modality's both sides together (the
+//!   official code has an expert per side, seven in all).
 //!
 //! Derived from MMVidSim `src/video/models/model_modules.py`. NOTE: the official experts apply
 //! batch norm to the input too and use QuickGELU; mmsim follows the paper's text.
