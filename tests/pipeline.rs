@@ -242,6 +242,39 @@ fn scored_ids(scores: &Value) -> Vec<u64> {
     v
 }
 
+/// A sampler that takes longer over a clip than a publisher waits for a full buffer loses no
+/// clip: it keeps reading its inputs between denoising steps, so its buffers do not stay full.
+/// (Before, ingest skipped it after the stall timeout, and the main job on two cores lost 14 of
+/// its 32 clips this way.)
+#[test]
+fn a_sampler_slower_than_the_stall_timeout_loses_no_clip() {
+    let f = fixture();
+    let s = Scratch::new();
+    // Forty denoising steps take the tiny sampler most of a second a clip; a step, 20 ms.
+    let text = pipeline(f, "\"fast\"", "on-failure", "")
+        .replace("steps = 3", "steps = 40")
+        .replace("[run]\n", "[run]\nstall_timeout_ms = 300\n");
+    let p = s.write("pipeline.toml", &text);
+    let mut up = s.up(&p, &["--clips", "16"]);
+    let status = wait_child(&mut up, Duration::from_secs(240), || s.up_log());
+    assert!(status.success(), "{}", s.up_log());
+    let mut ids = ingested(&s);
+    ids.sort_unstable();
+    assert_eq!(ids.len(), 16);
+    let sc = scores(&s);
+    assert_eq!(scored_ids(&sc), ids, "every streamed clip is scored:\n{}", s.up_log());
+    let per_clip: Vec<f64> = sc["clips"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["latency"]["stages_ms"]["sampler"].as_f64().unwrap())
+        .collect();
+    assert!(
+        per_clip.iter().all(|&ms| ms > 300.0),
+        "the sampler must be slower than the stall timeout: {per_clip:?} ms a clip"
+    );
+}
+
 #[test]
 fn a_full_run_scores_every_clip_and_writes_the_report() {
     let f = fixture();

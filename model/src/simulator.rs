@@ -277,7 +277,7 @@ impl<B: Backend> Simulator<B> {
         cfg: SamplerConfig,
         noise: &mut Noise,
     ) -> Tensor<B, 5> {
-        sample_clip(&self.unet, &self.config, context, tokens, schedule, cfg, noise)
+        sample_clip(&self.unet, &self.config, context, tokens, schedule, cfg, noise, || {})
     }
 }
 
@@ -364,11 +364,13 @@ pub fn denoise<B: Backend>(
     unet.forward(noisy, seen, t, tokens_per_frame(c, tokens))
 }
 
-/// Samples the predicted frames of a clip.
+/// Samples the predicted frames of a clip; `between_steps` runs after each denoising step (the
+/// sampler service reads its inputs there, so nothing waits for it a whole clip).
 ///
 /// # Shapes
 /// - `context`: `[B, history, 3, H, W]` in [-1, 1], `tokens`: `[B, h_a + F, d]`
 /// - output: `[B, F, 3, H, W]` in [-1, 1]
+#[allow(clippy::too_many_arguments)]
 pub fn sample_clip<B: Backend>(
     unet: &UNet3d<B>,
     c: &SimulatorConfig,
@@ -377,11 +379,14 @@ pub fn sample_clip<B: Backend>(
     schedule: &Schedule,
     cfg: SamplerConfig,
     noise: &mut Noise,
+    mut between_steps: impl FnMut(),
 ) -> Tensor<B, 5> {
     let [b, _, _, h, w] = context.dims();
     let device = context.device();
     sample(schedule, cfg, [b, c.horizon, 3, h, w], noise, &device, |x, t| {
-        denoise(unet, c, x, context.clone(), &vec![t; b], tokens.clone())
+        let v = denoise(unet, c, x, context.clone(), &vec![t; b], tokens.clone());
+        between_steps();
+        v
     })
 }
 

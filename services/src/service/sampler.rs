@@ -40,17 +40,38 @@ struct Job<'c> {
 }
 
 struct Sampler<B: Backend> {
+    model: Model<B>,
+    queue: Queue,
+}
+
+/// The UNet and how it samples.
+struct Model<B: Backend> {
     cfg: SimulatorConfig,
     unet: UNet3d<B>,
     schedule: Schedule,
     sampler: SamplerConfig,
     seed: u64,
     device: B::Device,
+}
+
+/// The clips received and not yet sampled. The sampler keeps reading its inputs while it
+/// samples (after every denoising step), so a clip that arrives waits here, not in a full
+/// shared-memory buffer: a publisher waits for a full buffer only so long before it skips the
+/// subscriber, and one clip of a slow model can take longer than that. The queue holds at
+/// most what ingest has streamed ahead of the sampler.
+struct Queue {
     condition_input: usize,
-    contexts: BTreeMap<u64, (Vec<u8>, TensorHeader)>,
-    conditions: BTreeMap<u64, (Vec<f32>, TensorHeader)>,
+    /// `[tokens, width]` of a condition.
+    condition_shape: [usize; 2],
+    /// `[history, 3, size, size]` of a context.
+    context_shape: [usize; 4],
+    contexts: BTreeMap<u64, Received<u8>>,
+    conditions: BTreeMap<u64, Received<f32>>,
     ended: bool,
 }
+
+/// A message's payload, copied out of shared memory, and its header.
+type Received<T> = (Vec<T>, TensorHeader);
 
 impl OnBackend for Job<'_> {
     type Output = Result<(), ServiceError>;
@@ -70,7 +91,7 @@ impl OnBackend for Job<'_> {
             .iter()
             .position(|s| TopicKind::of(s.topic()) == TopicKind::Condition)
             .ok_or_else(|| ServiceError::Failed("the sampler needs `condition` as an input".into()))?;
-        let mut s = Sampler {
+        let model = Model {
             schedule: Schedule::cosine(cfg.diffusion.timesteps),
             sampler: SamplerConfig {
                 kind: ctx.config.sampler,
@@ -81,23 +102,36 @@ impl OnBackend for Job<'_> {
             cfg,
             unet,
             device,
+        };
+        let (h, sz, k, d) =
+            (model.cfg.history, model.cfg.image_size, model.cfg.condition_tokens(), model.cfg.feature_dim);
+        // Warm up with one denoising step on zeros.
+        let warm = SamplerConfig { steps: 1, ..model.sampler };
+        let _ = model.predict(&vec![0u8; h * 3 * sz * sz], &vec![0.0; k * d], 0, warm, || {});
+        let queue = Queue {
             condition_input,
+            condition_shape: [k, d],
+            context_shape: [h, 3, sz, sz],
             contexts: BTreeMap::new(),
             conditions: BTreeMap::new(),
             ended: false,
         };
-        // Warm up with one denoising step on zeros.
-        let (h, sz, k, d) = (s.cfg.history, s.cfg.image_size, s.cfg.condition_tokens(), s.cfg.feature_dim);
-        let warm = SamplerConfig { steps: 1, ..s.sampler };
-        let _ = s.predict(&vec![0u8; h * 3 * sz * sz], &vec![0.0; k * d], 0, warm);
+        let mut s = Sampler { model, queue };
         ctx.mark_ready()?;
         outputs.handshake()?;
         serve(&inputs, &mut outputs, &mut s)
     }
 }
 
-impl<B: Backend> Sampler<B> {
-    fn predict(&self, context: &[u8], tokens: &[f32], clip: u64, sampler: SamplerConfig) -> Vec<u8> {
+impl<B: Backend> Model<B> {
+    fn predict(
+        &self,
+        context: &[u8],
+        tokens: &[f32],
+        clip: u64,
+        sampler: SamplerConfig,
+        between_steps: impl FnMut(),
+    ) -> Vec<u8> {
         let c = &self.cfg;
         let (h, s) = (c.history, c.image_size);
         let context = Tensor::<B, 5>::from_data(
@@ -109,19 +143,86 @@ impl<B: Backend> Sampler<B> {
             &self.device,
         );
         let mut noise = Noise::new(clip_seed(self.seed, clip));
-        let out = sample_clip(&self.unet, c, context, tokens, &self.schedule, sampler, &mut noise);
+        let out =
+            sample_clip(&self.unet, c, context, tokens, &self.schedule, sampler, &mut noise, between_steps);
         unit_to_pixels(&out.into_data().convert::<f32>().to_vec::<f32>().expect("f32 data"))
     }
+}
 
-    fn drain(&mut self, outputs: &mut Outputs) -> Result<(), ServiceError> {
-        let ready: Vec<u64> =
-            self.conditions.keys().filter(|c| self.contexts.contains_key(c)).copied().collect();
-        for clip in ready {
-            let (tokens, ch) = self.conditions.remove(&clip).expect("listed");
-            let (context, xh) = self.contexts.remove(&clip).expect("listed");
+impl Queue {
+    /// Takes everything waiting on every input.
+    fn receive(&mut self, inputs: &Inputs) -> Result<(), ServiceError> {
+        for (i, input) in inputs.subs.iter().enumerate() {
+            match input {
+                AnySubscriber::F32(sub) if i == self.condition_input => {
+                    while let Some(r) = sub.receive()? {
+                        inputs.note(&r, sub.topic());
+                        let h = *r.header();
+                        if h.is_end_of_stream() {
+                            self.ended = true;
+                        } else {
+                            expect_shape(
+                                sub.topic(),
+                                &h,
+                                &self.condition_shape,
+                                "condition tokens x the feature width",
+                            )?;
+                            self.conditions.insert(h.clip_id, (r.payload().to_vec(), h));
+                        }
+                    }
+                }
+                AnySubscriber::U8(sub) => {
+                    while let Some(r) = sub.receive()? {
+                        inputs.note(&r, sub.topic());
+                        let h = *r.header();
+                        if !h.is_end_of_stream() {
+                            expect_shape(
+                                sub.topic(),
+                                &h,
+                                &self.context_shape,
+                                "the model's context frames, RGB, at its image size",
+                            )?;
+                            self.contexts.insert(h.clip_id, (r.payload().to_vec(), h));
+                        }
+                    }
+                }
+                _ => {
+                    return Err(ServiceError::Failed(
+                        "the sampler reads `condition` (f32) and `video/context` (u8)".into(),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The first clip that has both its condition and its context, taken off the queue.
+    fn take_ready(&mut self) -> Option<(u64, Received<f32>, Received<u8>)> {
+        let clip = *self.conditions.keys().find(|c| self.contexts.contains_key(c))?;
+        Some((clip, self.conditions.remove(&clip)?, self.contexts.remove(&clip)?))
+    }
+}
+
+impl<B: Backend> Handler for Sampler<B> {
+    fn on_input(&mut self, inputs: &Inputs, outputs: &mut Outputs, _i: usize) -> Result<Flow, ServiceError> {
+        self.queue.receive(inputs)?;
+        while let Some((clip, (tokens, ch), (context, xh))) = self.queue.take_ready() {
             let started = now_ns();
-            let frames = self.predict(&context, &tokens, clip, self.sampler);
-            let c = &self.cfg;
+            // Between denoising steps: take what has arrived, and keep the statistics going.
+            let mut failed = None;
+            let (queue, stats) = (&mut self.queue, &mut *outputs);
+            let frames = self.model.predict(&context, &tokens, clip, self.model.sampler, || {
+                if failed.is_none() {
+                    failed = queue
+                        .receive(inputs)
+                        .and_then(|()| stats.publish_stats_when_due(inputs).map(drop))
+                        .err();
+                }
+            });
+            if let Some(e) = failed {
+                return Err(e);
+            }
+            let c = &self.model.cfg;
             let mut h = TensorHeader::new(clip, DType::U8, &[c.horizon, 3, c.image_size, c.image_size]);
             h.inherit_stamps(&xh);
             h.inherit_stamps(&ch);
@@ -135,50 +236,7 @@ impl<B: Backend> Sampler<B> {
             outputs.note_sent(0);
             outputs.note_stage(now_ns() - started);
         }
-        Ok(())
-    }
-}
-
-impl<B: Backend> Handler for Sampler<B> {
-    fn on_input(&mut self, inputs: &Inputs, outputs: &mut Outputs, i: usize) -> Result<Flow, ServiceError> {
-        match &inputs.subs[i] {
-            AnySubscriber::F32(sub) if i == self.condition_input => {
-                while let Some(r) = sub.receive()? {
-                    inputs.note(&r, sub.topic());
-                    let h = *r.header();
-                    if h.is_end_of_stream() {
-                        self.ended = true;
-                    } else {
-                        let expected = [self.cfg.condition_tokens(), self.cfg.feature_dim];
-                        expect_shape(sub.topic(), &h, &expected, "condition tokens x the feature width")?;
-                        self.conditions.insert(h.clip_id, (r.payload().to_vec(), h));
-                    }
-                }
-            }
-            AnySubscriber::U8(sub) => {
-                while let Some(r) = sub.receive()? {
-                    inputs.note(&r, sub.topic());
-                    let h = *r.header();
-                    if !h.is_end_of_stream() {
-                        let (hist, s) = (self.cfg.history, self.cfg.image_size);
-                        expect_shape(
-                            sub.topic(),
-                            &h,
-                            &[hist, 3, s, s],
-                            "the model's context frames, RGB, at its image size",
-                        )?;
-                        self.contexts.insert(h.clip_id, (r.payload().to_vec(), h));
-                    }
-                }
-            }
-            _ => {
-                return Err(ServiceError::Failed(
-                    "the sampler reads `condition` (f32) and `video/context` (u8)".into(),
-                ));
-            }
-        }
-        self.drain(outputs)?;
-        if self.ended && self.conditions.is_empty() {
+        if self.queue.ended && self.queue.conditions.is_empty() {
             outputs.pubs[0].publish_end()?;
             return Ok(Flow::Stop);
         }

@@ -301,7 +301,7 @@ impl Scorer<'_> {
         if !lost.is_empty() {
             let ids: Vec<String> = lost.iter().map(u64::to_string).collect();
             summary.notes.push(format!(
-                "{} clip(s) that ingest streamed never reached the scorer predicted (a service on the way was down when they passed) and are not scored: {}",
+                "{} clip(s) that ingest streamed never reached the scorer predicted (a service on the way was down when they passed, or skipped them while its buffer stayed full: the run's SKIPPED column says where) and are not scored: {}",
                 ids.len(),
                 ids.join(", ")
             ));
