@@ -190,9 +190,12 @@ impl Scorer<'_> {
         Ok(())
     }
 
-    fn drain(&mut self, outputs: &mut Outputs) -> Result<(), ServiceError> {
-        let ready: Vec<u64> = self.predicted.keys().filter(|c| self.truth.contains_key(c)).copied().collect();
-        for clip in ready {
+    /// Scores every clip that has its prediction and its true frames. Between clips it takes in
+    /// what has arrived, so a backlog (LPIPS and I3D take seconds a clip on a CPU) keeps no
+    /// publisher waiting on a full buffer longer than one clip.
+    fn drain(&mut self, inputs: &Inputs, outputs: &mut Outputs) -> Result<(), ServiceError> {
+        while let Some(clip) = self.predicted.keys().find(|c| self.truth.contains_key(c)).copied() {
+            self.take_in_all(inputs)?;
             let (pred, h) = self.predicted.remove(&clip).expect("listed");
             let truth = self.truth.remove(&clip).expect("listed");
             if self.scored.contains(&clip) {
@@ -345,18 +348,24 @@ impl Handler for Scorer<'_> {
         if self.ended {
             // The last predictions may have overtaken their true frames: take in what every
             // other input holds before the end.
-            for (j, other) in inputs.subs.iter().enumerate() {
-                if let (true, AnySubscriber::U8(other)) = (j != i, other) {
-                    self.take_in(inputs, j, other)?;
-                }
-            }
+            self.take_in_all(inputs)?;
         }
-        self.drain(outputs)?;
+        self.drain(inputs, outputs)?;
         Ok(if self.ended { Flow::Stop } else { Flow::Continue })
     }
 }
 
 impl Scorer<'_> {
+    /// Takes in the samples queued on every input.
+    fn take_in_all(&mut self, inputs: &Inputs) -> Result<(), ServiceError> {
+        for (i, sub) in inputs.subs.iter().enumerate() {
+            if let AnySubscriber::U8(sub) = sub {
+                self.take_in(inputs, i, sub)?;
+            }
+        }
+        Ok(())
+    }
+
     /// Takes in the samples queued on input `i`.
     fn take_in(
         &mut self,
