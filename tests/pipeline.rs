@@ -242,18 +242,21 @@ fn scored_ids(scores: &Value) -> Vec<u64> {
     v
 }
 
-/// A sampler that takes longer over a clip than a publisher waits for a full buffer loses no
-/// clip: it keeps reading its inputs between denoising steps, so its buffers do not stay full.
-/// (Before, ingest skipped it after the stall timeout, and the main job on two cores lost 14 of
-/// its 32 clips this way.)
+/// A backlog at the sampler loses no clip. With ingest at full speed the sampler holds clips
+/// waiting while it samples; it keeps reading its inputs between denoising steps and samples one
+/// clip a wake-up, so no buffer stays full for a whole stall timeout. (Before, it sampled every
+/// clip it held before it read again: ingest skipped it, and the main job on two cores lost 14
+/// of its 32 clips this way.)
 #[test]
-fn a_sampler_slower_than_the_stall_timeout_loses_no_clip() {
+fn a_backlog_at_the_sampler_loses_no_clip() {
     let f = fixture();
     let s = Scratch::new();
-    // Forty denoising steps take the tiny sampler most of a second a clip; a step, 20 ms.
+    // Eighty denoising steps take the tiny sampler over a second a clip: four clips waiting
+    // outlast the stall timeout, one does not.
+    let stall_ms = 3000.0;
     let text = pipeline(f, "\"fast\"", "on-failure", "")
-        .replace("steps = 3", "steps = 40")
-        .replace("[run]\n", "[run]\nstall_timeout_ms = 300\n");
+        .replace("steps = 3", "steps = 80")
+        .replace("[run]\n", &format!("[run]\nstall_timeout_ms = {stall_ms}\n"));
     let p = s.write("pipeline.toml", &text);
     let mut up = s.up(&p, &["--clips", "16"]);
     let status = wait_child(&mut up, Duration::from_secs(240), || s.up_log());
@@ -263,16 +266,15 @@ fn a_sampler_slower_than_the_stall_timeout_loses_no_clip() {
     assert_eq!(ids.len(), 16);
     let sc = scores(&s);
     assert_eq!(scored_ids(&sc), ids, "every streamed clip is scored:\n{}", s.up_log());
-    let per_clip: Vec<f64> = sc["clips"]
+    let mut per_clip: Vec<f64> = sc["clips"]
         .as_array()
         .unwrap()
         .iter()
         .map(|c| c["latency"]["stages_ms"]["sampler"].as_f64().unwrap())
         .collect();
-    assert!(
-        per_clip.iter().all(|&ms| ms > 300.0),
-        "the sampler must be slower than the stall timeout: {per_clip:?} ms a clip"
-    );
+    per_clip.sort_by(f64::total_cmp);
+    let median = per_clip[per_clip.len() / 2];
+    assert!(4.0 * median > stall_ms, "four clips must outlast the stall timeout: {median} ms a clip");
 }
 
 #[test]

@@ -4,6 +4,7 @@
 //! reproduces the same frames bit for bit.
 
 use std::collections::BTreeMap;
+use std::time::Duration;
 
 use burn::prelude::*;
 use model::checkpoint::{self, Part};
@@ -42,6 +43,8 @@ struct Job<'c> {
 struct Sampler<B: Backend> {
     model: Model<B>,
     queue: Queue,
+    /// Whether `video/predicted`'s end-of-stream marker is out.
+    output_ended: bool,
 }
 
 /// The UNet and how it samples.
@@ -54,11 +57,11 @@ struct Model<B: Backend> {
     device: B::Device,
 }
 
-/// The clips received and not yet sampled. The sampler keeps reading its inputs while it
-/// samples (after every denoising step), so a clip that arrives waits here, not in a full
-/// shared-memory buffer: a publisher waits for a full buffer only so long before it skips the
-/// subscriber, and one clip of a slow model can take longer than that. The queue holds at
-/// most what ingest has streamed ahead of the sampler.
+/// The clips received and not yet sampled. The sampler reads its inputs after every denoising
+/// step, so what arrives while it samples waits here rather than in a full shared-memory
+/// buffer, which a publisher waits for only `stall_timeout_ms` before it skips the subscriber.
+/// It stops reading once [`MAX_READY`] clips are ready: then a publisher waits at most the one
+/// clip in progress, and a stop or a swap has at most that many clips to finish.
 struct Queue {
     condition_input: usize,
     /// `[tokens, width]` of a condition.
@@ -72,6 +75,9 @@ struct Queue {
 
 /// A message's payload, copied out of shared memory, and its header.
 type Received<T> = (Vec<T>, TensorHeader);
+
+/// Clips with both their inputs that the queue holds before it stops reading.
+const MAX_READY: usize = crate::plan::BUFFER;
 
 impl OnBackend for Job<'_> {
     type Output = Result<(), ServiceError>;
@@ -116,7 +122,7 @@ impl OnBackend for Job<'_> {
             conditions: BTreeMap::new(),
             ended: false,
         };
-        let mut s = Sampler { model, queue };
+        let mut s = Sampler { model, queue, output_ended: false };
         ctx.mark_ready()?;
         outputs.handshake()?;
         serve(&inputs, &mut outputs, &mut s)
@@ -150,12 +156,14 @@ impl<B: Backend> Model<B> {
 }
 
 impl Queue {
-    /// Takes everything waiting on every input.
-    fn receive(&mut self, inputs: &Inputs) -> Result<(), ServiceError> {
+    /// Takes what waits on every input, until `cap` clips are ready.
+    fn receive(&mut self, inputs: &Inputs, cap: usize) -> Result<(), ServiceError> {
         for (i, input) in inputs.subs.iter().enumerate() {
             match input {
                 AnySubscriber::F32(sub) if i == self.condition_input => {
-                    while let Some(r) = sub.receive()? {
+                    while self.ready() < cap
+                        && let Some(r) = sub.receive()?
+                    {
                         inputs.note(&r, sub.topic());
                         let h = *r.header();
                         if h.is_end_of_stream() {
@@ -172,7 +180,9 @@ impl Queue {
                     }
                 }
                 AnySubscriber::U8(sub) => {
-                    while let Some(r) = sub.receive()? {
+                    while self.ready() < cap
+                        && let Some(r) = sub.receive()?
+                    {
                         inputs.note(&r, sub.topic());
                         let h = *r.header();
                         if !h.is_end_of_stream() {
@@ -196,6 +206,11 @@ impl Queue {
         Ok(())
     }
 
+    /// How many clips have both their condition and their context.
+    fn ready(&self) -> usize {
+        self.conditions.keys().filter(|c| self.contexts.contains_key(c)).count()
+    }
+
     /// The first clip that has both its condition and its context, taken off the queue.
     fn take_ready(&mut self) -> Option<(u64, Received<f32>, Received<u8>)> {
         let clip = *self.conditions.keys().find(|c| self.contexts.contains_key(c))?;
@@ -203,43 +218,82 @@ impl Queue {
     }
 }
 
+impl<B: Backend> Sampler<B> {
+    /// Samples one clip and publishes its frames. Between denoising steps it keeps the
+    /// statistics going and, if `read`, takes in what has arrived.
+    fn sample(
+        &mut self,
+        (clip, (tokens, ch), (context, xh)): (u64, Received<f32>, Received<u8>),
+        inputs: &Inputs,
+        outputs: &mut Outputs,
+        read: bool,
+    ) -> Result<(), ServiceError> {
+        let started = now_ns();
+        let mut failed = None;
+        let (queue, stats) = (&mut self.queue, &mut *outputs);
+        let frames = self.model.predict(&context, &tokens, clip, self.model.sampler, || {
+            if failed.is_none() {
+                let received = if read { queue.receive(inputs, MAX_READY) } else { Ok(()) };
+                failed = received.and_then(|()| stats.publish_stats_when_due(inputs).map(drop)).err();
+            }
+        });
+        let c = &self.model.cfg;
+        let mut h = TensorHeader::new(clip, DType::U8, &[c.horizon, 3, c.image_size, c.image_size]);
+        h.inherit_stamps(&xh);
+        h.inherit_stamps(&ch);
+        h.modality_mask = ch.modality_mask;
+        h.stamp_started(Stage::Sampler, started);
+        h.stamp_finished(Stage::Sampler, now_ns());
+        let AnyPublisher::U8(p) = &mut outputs.pubs[0] else {
+            return Err(ServiceError::Failed("`video/predicted` must carry u8".into()));
+        };
+        p.publish(h, &frames)?;
+        outputs.note_sent(0);
+        outputs.note_stage(now_ns() - started);
+        // The clip is out; an input that failed meanwhile ends the service now.
+        failed.map_or(Ok(()), Err)
+    }
+
+    /// Once the conditions have ended and each has been sampled, ends the output too (once).
+    fn end_when_done(&mut self, outputs: &mut Outputs) -> Result<Flow, ServiceError> {
+        if !(self.queue.ended && self.queue.conditions.is_empty()) {
+            return Ok(Flow::Continue);
+        }
+        if !self.output_ended {
+            outputs.pubs[0].publish_end()?;
+            self.output_ended = true;
+        }
+        Ok(Flow::Stop)
+    }
+}
+
+/// One clip a wake-up: `serve` answers stop requests, signals and handshakes between clips.
 impl<B: Backend> Handler for Sampler<B> {
     fn on_input(&mut self, inputs: &Inputs, outputs: &mut Outputs, _i: usize) -> Result<Flow, ServiceError> {
-        self.queue.receive(inputs)?;
-        while let Some((clip, (tokens, ch), (context, xh))) = self.queue.take_ready() {
-            let started = now_ns();
-            // Between denoising steps: take what has arrived, and keep the statistics going.
-            let mut failed = None;
-            let (queue, stats) = (&mut self.queue, &mut *outputs);
-            let frames = self.model.predict(&context, &tokens, clip, self.model.sampler, || {
-                if failed.is_none() {
-                    failed = queue
-                        .receive(inputs)
-                        .and_then(|()| stats.publish_stats_when_due(inputs).map(drop))
-                        .err();
-                }
-            });
-            if let Some(e) = failed {
-                return Err(e);
-            }
-            let c = &self.model.cfg;
-            let mut h = TensorHeader::new(clip, DType::U8, &[c.horizon, 3, c.image_size, c.image_size]);
-            h.inherit_stamps(&xh);
-            h.inherit_stamps(&ch);
-            h.modality_mask = ch.modality_mask;
-            h.stamp_started(Stage::Sampler, started);
-            h.stamp_finished(Stage::Sampler, now_ns());
-            let AnyPublisher::U8(p) = &mut outputs.pubs[0] else {
-                return Err(ServiceError::Failed("`video/predicted` must carry u8".into()));
-            };
-            p.publish(h, &frames)?;
-            outputs.note_sent(0);
-            outputs.note_stage(now_ns() - started);
+        self.queue.receive(inputs, MAX_READY)?;
+        self.end_when_done(outputs)
+    }
+
+    fn next_timeout(&self) -> Option<Duration> {
+        (self.queue.ready() > 0).then_some(Duration::ZERO)
+    }
+
+    fn on_timeout(&mut self, inputs: &Inputs, outputs: &mut Outputs) -> Result<Flow, ServiceError> {
+        if let Some(clip) = self.queue.take_ready() {
+            self.sample(clip, inputs, outputs, true)?;
         }
-        if self.queue.ended && self.queue.conditions.is_empty() {
-            outputs.pubs[0].publish_end()?;
-            return Ok(Flow::Stop);
+        self.queue.receive(inputs, MAX_READY)?;
+        self.end_when_done(outputs)
+    }
+
+    /// Finishes every clip that reached it, in its queue and in its buffers, then reads nothing
+    /// more: a sampler swapped out ends after those (at most [`MAX_READY`] and a buffer's worth),
+    /// and one asked to finish once its upstream has ended has all the rest of the stream there.
+    fn on_stop(&mut self, inputs: &Inputs, outputs: &mut Outputs) -> Result<(), ServiceError> {
+        self.queue.receive(inputs, usize::MAX)?;
+        while let Some(clip) = self.queue.take_ready() {
+            self.sample(clip, inputs, outputs, false)?;
         }
-        Ok(Flow::Continue)
+        self.end_when_done(outputs).map(drop)
     }
 }
