@@ -113,7 +113,9 @@ pub fn prepare(args: PrepareArgs) -> Result<ExitCode> {
         },
     };
     let shares = [args.val_share, args.test_share];
-    if shares.iter().any(|s| !(0.0..1.0).contains(s)) || shares.iter().sum::<f64>() >= 1.0 {
+    if args.split_by == SplitBy::Time
+        && (shares.iter().any(|s| !(0.0..1.0).contains(s)) || shares.iter().sum::<f64>() >= 1.0)
+    {
         bail!(
             "`--val-share {}` and `--test-share {}`: expected each in [0, 1) and together under 1, so something trains",
             args.val_share,

@@ -80,16 +80,13 @@ impl SplitRule {
                 let span = recording.1 - recording.0;
                 let val_from = recording.0 + (1.0 - val - test) * span;
                 let test_from = recording.0 + (1.0 - test) * span;
-                let within = |from: f64, to: f64| clip.0 >= from && clip.1 < to;
-                if within(f64::NEG_INFINITY, val_from) {
-                    Some(Split::Train)
-                } else if within(val_from, test_from) {
-                    Some(Split::Val)
-                } else if within(test_from, f64::INFINITY) {
-                    Some(Split::Test)
-                } else {
-                    None
-                }
+                // Each split ends where the next begins; the last one with a share runs to the end.
+                let train = clip.1 < val_from || val + test == 0.0;
+                let in_val = *val > 0.0 && clip.0 >= val_from && (clip.1 < test_from || *test == 0.0);
+                let in_test = *test > 0.0 && clip.0 >= test_from;
+                [(train, Split::Train), (in_val, Split::Val), (in_test, Split::Test)]
+                    .into_iter()
+                    .find_map(|(inside, split)| inside.then_some(split))
             }
         }
     }
@@ -570,6 +567,16 @@ mod tests {
         assert_eq!(of((181.0, 200.0)), Some(Split::Test));
         assert_eq!(of((155.0, 165.0)), None, "across train and val");
         assert_eq!(of((175.0, 185.0)), None, "across val and test");
+        // The last split with a share runs to the recording's end.
+        let no_test = SplitRule::Time { val: 0.2, test: 0.0 };
+        assert_eq!(no_test.of(3, (190.0, 200.0), recording), Some(Split::Val));
+        assert_eq!(
+            SplitRule::Time { val: 0.0, test: 0.0 }.of(3, (190.0, 200.0), recording),
+            Some(Split::Train)
+        );
+        let no_val = SplitRule::Time { val: 0.0, test: 0.2 };
+        assert_eq!(no_val.of(3, (175.0, 185.0), recording), None);
+        assert_eq!(no_val.of(3, (181.0, 200.0), recording), Some(Split::Test));
         // By subject, time does not matter.
         let by_subject = SplitRule::default();
         let of = |subject| by_subject.of(subject, (155.0, 165.0), recording);
