@@ -8,6 +8,7 @@
 //! scorer restarted after a crash keeps the clips its predecessor scored.
 
 use std::collections::{BTreeMap, BTreeSet};
+use std::time::Duration;
 
 use model::metrics::{ClipScores, score_clip};
 use serde::{Deserialize, Serialize};
@@ -190,19 +191,26 @@ impl Scorer<'_> {
         Ok(())
     }
 
-    /// Scores every clip that has its prediction and its true frames. Between clips it takes in
-    /// what has arrived, so a backlog (LPIPS and I3D take seconds a clip on a CPU) keeps no
-    /// publisher waiting on a full buffer longer than one clip.
-    fn drain(&mut self, inputs: &Inputs, outputs: &mut Outputs) -> Result<(), ServiceError> {
-        while let Some(clip) = self.predicted.keys().find(|c| self.truth.contains_key(c)).copied() {
-            self.take_in_all(inputs)?;
+    /// Stop once the predictions have ended and none that has its true frames is left.
+    fn flow(&self) -> Flow {
+        if self.ended && self.next_ready().is_none() { Flow::Stop } else { Flow::Continue }
+    }
+
+    /// The first clip that has its prediction and its true frames.
+    fn next_ready(&self) -> Option<u64> {
+        self.predicted.keys().find(|c| self.truth.contains_key(c)).copied()
+    }
+
+    /// Scores the next clip that has its prediction and its true frames, if one has.
+    fn score_next(&mut self, outputs: &mut Outputs) -> Result<(), ServiceError> {
+        if let Some(clip) = self.next_ready() {
             let (pred, h) = self.predicted.remove(&clip).expect("listed");
             let truth = self.truth.remove(&clip).expect("listed");
             if self.scored.contains(&clip) {
                 // Streamed again by an ingest restarted before it could note the clip done.
                 tracing::warn!(clip, "already scored; the repeat is not scored again");
                 self.context.remove(&clip);
-                continue;
+                return Ok(());
             }
             let started = now_ns();
             let dims = h.shape();
@@ -340,7 +348,7 @@ impl Scorer<'_> {
 }
 
 impl Handler for Scorer<'_> {
-    fn on_input(&mut self, inputs: &Inputs, outputs: &mut Outputs, i: usize) -> Result<Flow, ServiceError> {
+    fn on_input(&mut self, inputs: &Inputs, _outputs: &mut Outputs, i: usize) -> Result<Flow, ServiceError> {
         let AnySubscriber::U8(sub) = &inputs.subs[i] else {
             return Err(ServiceError::Failed("the scorer reads u8 video topics".into()));
         };
@@ -350,8 +358,29 @@ impl Handler for Scorer<'_> {
             // other input holds before the end.
             self.take_in_all(inputs)?;
         }
-        self.drain(inputs, outputs)?;
-        Ok(if self.ended { Flow::Stop } else { Flow::Continue })
+        Ok(self.flow())
+    }
+
+    fn next_timeout(&self) -> Option<Duration> {
+        self.next_ready().map(|_| Duration::ZERO)
+    }
+
+    /// One clip a wake-up (LPIPS and I3D take seconds a clip on a CPU): between clips `serve`
+    /// answers stop requests and signals, and what has arrived is taken in, so no publisher
+    /// waits on a full buffer longer than one clip.
+    fn on_timeout(&mut self, inputs: &Inputs, outputs: &mut Outputs) -> Result<Flow, ServiceError> {
+        self.score_next(outputs)?;
+        self.take_in_all(inputs)?;
+        Ok(self.flow())
+    }
+
+    /// Scores what reached it, reading nothing more.
+    fn on_stop(&mut self, inputs: &Inputs, outputs: &mut Outputs) -> Result<(), ServiceError> {
+        self.take_in_all(inputs)?;
+        while self.next_ready().is_some() {
+            self.score_next(outputs)?;
+        }
+        Ok(())
     }
 }
 
