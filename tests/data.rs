@@ -171,24 +171,14 @@ fn prepare_splits_by_subject_and_normalizes_with_training_statistics_only() {
 fn prepare_by_time_holds_out_the_end_of_every_recording() {
     let (s, dir) = world();
     let out = s.path("clips-by-time.h5");
-    let o = s
-        .cmd(&[
-            "prepare",
-            "--dir",
-            dir.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--size",
-            "16",
-            "--split-by",
-            "time",
-            "--val-share",
-            "0.2",
-            "--test-share",
-            "0.25",
-        ])
-        .output()
-        .unwrap();
+    let prepare = |val: &str, test: &str| {
+        let (dir, out) = (dir.to_str().unwrap(), out.to_str().unwrap());
+        s.cmd(&["prepare", "--dir", dir, "--out", out, "--size", "16", "--split-by", "time"])
+            .args(["--val-share", val, "--test-share", test])
+            .output()
+            .unwrap()
+    };
+    let o = prepare("0.2", "0.25");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let f = hdf5::File::open(&out).unwrap();
     let subject: Vec<u32> = f.dataset("subject").unwrap().read_raw().unwrap();
@@ -226,19 +216,7 @@ fn prepare_by_time_holds_out_the_end_of_every_recording() {
     }
     assert!(tested >= 4, "only {tested} of 6 subjects have test clips");
     // Shares that leave nothing to train on are refused.
-    let o = s
-        .cmd(&[
-            "prepare",
-            "--dir",
-            dir.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--split-by",
-            "time",
-        ])
-        .args(["--val-share", "0.5", "--test-share", "0.5"])
-        .output()
-        .unwrap();
+    let o = prepare("0.5", "0.5");
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("together under 1"), "{err}");
 }

@@ -206,14 +206,18 @@ impl Queue {
         Ok(())
     }
 
-    /// How many clips have both their condition and their context.
-    fn ready(&self) -> usize {
-        self.conditions.keys().filter(|c| self.contexts.contains_key(c)).count()
+    /// The clips that have both their condition and their context.
+    fn ready_clips(&self) -> impl Iterator<Item = u64> + '_ {
+        self.conditions.keys().filter(|c| self.contexts.contains_key(c)).copied()
     }
 
-    /// The first clip that has both its condition and its context, taken off the queue.
+    fn ready(&self) -> usize {
+        self.ready_clips().count()
+    }
+
+    /// The first ready clip, taken off the queue.
     fn take_ready(&mut self) -> Option<(u64, Received<f32>, Received<u8>)> {
-        let clip = *self.conditions.keys().find(|c| self.contexts.contains_key(c))?;
+        let clip = self.ready_clips().next()?;
         Some((clip, self.conditions.remove(&clip)?, self.contexts.remove(&clip)?))
     }
 }

@@ -203,61 +203,60 @@ impl Scorer<'_> {
 
     /// Scores the next clip that has its prediction and its true frames, if one has.
     fn score_next(&mut self, outputs: &mut Outputs) -> Result<(), ServiceError> {
-        if let Some(clip) = self.next_ready() {
-            let (pred, h) = self.predicted.remove(&clip).expect("listed");
-            let truth = self.truth.remove(&clip).expect("listed");
-            if self.scored.contains(&clip) {
-                // Streamed again by an ingest restarted before it could note the clip done.
-                tracing::warn!(clip, "already scored; the repeat is not scored again");
-                self.context.remove(&clip);
-                return Ok(());
-            }
-            let started = now_ns();
-            let dims = h.shape();
-            let (f, hh, ww) = (dims[0], dims[2], dims[3]);
-            if truth.len() != pred.len() {
-                return Err(ServiceError::Failed(format!(
-                    "clip {clip}: {} predicted values but {} true ones; the sampler and ingest disagree on the clip size",
-                    pred.len(),
-                    truth.len()
-                )));
-            }
-            let mut scores = score_clip(clip, &pred, &truth, f, hh, ww);
-            scores.modalities = h.mask().to_string();
-            scores.frame_lpips = self.perceptual.frame_lpips(&pred, &truth, f, hh, ww);
-            let context = self.context.get(&clip).map(Vec::as_slice);
-            if let Some(features) = self.perceptual.add_clip(clip, context, &pred, &truth, f, hh, ww) {
-                self.features.append(&serde_json::to_string(&features).expect("serializable"))?;
-            }
-            let mut hdr = h;
-            hdr.stamp_started(Stage::Scorer, started);
-            let done = now_ns();
-            hdr.stamp_finished(Stage::Scorer, done);
-            let report = ClipReport { scores, latency: latency(&hdr, done) };
-            self.publish_json(outputs, &report, 0)?;
-            outputs.note_sent(0);
-            outputs.note_stage(now_ns() - started);
-            let report_dir = self.ctx.pipeline.run.report.as_ref();
-            if let Some(dir) = report_dir.filter(|_| self.strips < crate::report::MAX_STRIPS) {
-                self.strips += 1;
-                let context = self.context.remove(&clip);
-                crate::report::write_clip_strip(
-                    dir,
-                    &report.scores,
-                    context.as_deref(),
-                    &pred,
-                    &truth,
-                    f,
-                    hh,
-                    ww,
-                )
-                .map_err(|e| ServiceError::Failed(format!("cannot write the strip of clip {clip}: {e}")))?;
-            } else {
-                self.context.remove(&clip);
-            }
-            self.journal.append(&serde_json::to_string(&report).expect("serializable"))?;
-            self.scored.insert(clip);
+        let Some(clip) = self.next_ready() else { return Ok(()) };
+        let (pred, h) = self.predicted.remove(&clip).expect("listed");
+        let truth = self.truth.remove(&clip).expect("listed");
+        if self.scored.contains(&clip) {
+            // Streamed again by an ingest restarted before it could note the clip done.
+            tracing::warn!(clip, "already scored; the repeat is not scored again");
+            self.context.remove(&clip);
+            return Ok(());
         }
+        let started = now_ns();
+        let dims = h.shape();
+        let (f, hh, ww) = (dims[0], dims[2], dims[3]);
+        if truth.len() != pred.len() {
+            return Err(ServiceError::Failed(format!(
+                "clip {clip}: {} predicted values but {} true ones; the sampler and ingest disagree on the clip size",
+                pred.len(),
+                truth.len()
+            )));
+        }
+        let mut scores = score_clip(clip, &pred, &truth, f, hh, ww);
+        scores.modalities = h.mask().to_string();
+        scores.frame_lpips = self.perceptual.frame_lpips(&pred, &truth, f, hh, ww);
+        let context = self.context.get(&clip).map(Vec::as_slice);
+        if let Some(features) = self.perceptual.add_clip(clip, context, &pred, &truth, f, hh, ww) {
+            self.features.append(&serde_json::to_string(&features).expect("serializable"))?;
+        }
+        let mut hdr = h;
+        hdr.stamp_started(Stage::Scorer, started);
+        let done = now_ns();
+        hdr.stamp_finished(Stage::Scorer, done);
+        let report = ClipReport { scores, latency: latency(&hdr, done) };
+        self.publish_json(outputs, &report, 0)?;
+        outputs.note_sent(0);
+        outputs.note_stage(now_ns() - started);
+        let report_dir = self.ctx.pipeline.run.report.as_ref();
+        if let Some(dir) = report_dir.filter(|_| self.strips < crate::report::MAX_STRIPS) {
+            self.strips += 1;
+            let context = self.context.remove(&clip);
+            crate::report::write_clip_strip(
+                dir,
+                &report.scores,
+                context.as_deref(),
+                &pred,
+                &truth,
+                f,
+                hh,
+                ww,
+            )
+            .map_err(|e| ServiceError::Failed(format!("cannot write the strip of clip {clip}: {e}")))?;
+        } else {
+            self.context.remove(&clip);
+        }
+        self.journal.append(&serde_json::to_string(&report).expect("serializable"))?;
+        self.scored.insert(clip);
         Ok(())
     }
 
