@@ -251,11 +251,12 @@ fn scored_ids(scores: &Value) -> Vec<u64> {
 fn a_backlog_at_the_sampler_loses_no_clip() {
     let f = fixture();
     let s = Scratch::new();
-    // Eighty denoising steps take the tiny sampler over a second a clip: four clips waiting
-    // outlast the stall timeout, one does not.
-    let stall_ms = 3000.0;
+    // Forty denoising steps take the tiny sampler about 0.7 s a clip: four clips waiting outlast
+    // the stall timeout, and one clip (what a publisher waits for at most) is a third of it, so
+    // a machine three times slower still passes.
+    let stall_ms = 2500.0;
     let text = pipeline(f, "\"fast\"", "on-failure", "")
-        .replace("steps = 3", "steps = 80")
+        .replace("steps = 3", "steps = 40")
         .replace("[run]\n", &format!("[run]\nstall_timeout_ms = {stall_ms}\n"));
     let p = s.write("pipeline.toml", &text);
     let mut up = s.up(&p, &["--clips", "16"]);
