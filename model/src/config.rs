@@ -52,6 +52,13 @@ pub struct SimulatorConfig {
     /// History action tokens in the condition, `h(x, a)` (0 = future actions only).
     pub action_history: usize,
     pub modalities: Vec<Modality>,
+    /// Modalities whose experts read each frame relative to the present, the last context
+    /// frame: `a_{k,m} − a_{t−1,m}` (empty: every reading as recorded, as in the paper). An
+    /// expert sees one frame, so a turn read as an absolute pose is left for the UNet to
+    /// difference; read as a change it is learnt far sooner (docs/BENCHMARKS.md, "Readings
+    /// relative to the present"). A modality named here but not in `modalities` is ignored.
+    #[serde(default)]
+    pub relative_actions: Vec<Modality>,
     /// The anchor dimension `d`: frame features, projected action features, condition tokens.
     pub feature_dim: usize,
     pub expert: ExpertConfig,
@@ -119,6 +126,9 @@ impl SimulatorConfig {
                 "`context_frames` {} must be 1 to `history` ({})",
                 self.context_frames, self.history
             ));
+        }
+        if self.relative_actions.contains(&Modality::Text) {
+            return bad("`relative_actions` names `text`; an activity index has no difference".into());
         }
         if self.action_history > self.history {
             return bad(format!(

@@ -8,6 +8,7 @@
 
 use burn::prelude::*;
 use burn::tensor::activation::log_softmax;
+use shared_types::Modality;
 
 use crate::anchor::{anchor, channel_attention};
 use crate::config::{FeatureLearning, SimulatorConfig};
@@ -137,15 +138,17 @@ pub struct Conditioning<B: Backend> {
 }
 
 impl<B: Backend> Simulator<B> {
-    /// Encodes modality `index` for every frame.
+    /// Encodes modality `index` for every frame; the reconstruction comes with the expert input
+    /// it reconstructs (see [`expert_input`]).
     ///
     /// # Shapes
-    /// - `signal`: `[B, T, D_m]` → projected `[B, T, d]`, reconstruction `[B·T, D_m]`
-    pub fn encode(&self, index: usize, signal: Tensor<B, 3>) -> (Tensor<B, 3>, Option<Tensor<B, 2>>) {
+    /// - `signal`: `[B, T, D_m]` → projected `[B, T, d]`, reconstruction and input `[B·T, D_m]`
+    pub fn encode(&self, index: usize, signal: Tensor<B, 3>) -> (Tensor<B, 3>, Option<[Tensor<B, 2>; 2]>) {
         let [b, t, dm] = signal.dims();
-        let out = self.encoders[index].forward(signal.reshape([b * t, dm]));
+        let input = expert_input(&self.config, self.config.modalities[index], signal).reshape([b * t, dm]);
+        let out = self.encoders[index].forward(input.clone());
         let d = self.config.feature_dim;
-        (out.projected.reshape([b, t, d]), out.reconstruction)
+        (out.projected.reshape([b, t, d]), out.reconstruction.map(|r| [r, input]))
     }
 
     /// `z_x` of frames from the frozen frame encoder.
@@ -195,9 +198,8 @@ impl<B: Backend> Simulator<B> {
         let mut decoders = 0;
         for (i, signal) in batch.signals.iter().enumerate() {
             let (p, rec) = self.encode(i, signal.clone());
-            if let Some(rec) = rec {
-                let [_, _, dm] = signal.dims();
-                ssl = ssl + ssl_loss(rec, signal.clone().reshape([b * t, dm]));
+            if let Some([rec, input]) = rec {
+                ssl = ssl + ssl_loss(rec, input);
                 decoders += 1;
             }
             projected.push(p);
@@ -296,6 +298,20 @@ pub fn frame_features<B: Backend>(
     let [b, t, ch, h, w] = frames.dims();
     let z = fe.encode(frames.reshape([b * t, ch, h, w])).detach();
     z.reshape([b, t, c.feature_dim])
+}
+
+/// What modality `m`'s expert reads of a clip's signal: the signal itself, or for a modality in
+/// `relative_actions` each frame's reading minus the present's (the last context frame).
+///
+/// # Shapes
+/// - `signal`: `[B, T, D_m]` → `[B, T, D_m]`
+pub fn expert_input<B: Backend>(c: &SimulatorConfig, m: Modality, signal: Tensor<B, 3>) -> Tensor<B, 3> {
+    if !c.relative_actions.contains(&m) {
+        return signal;
+    }
+    let [b, t, dm] = signal.dims();
+    let present = signal.clone().slice(s![.., c.history - 1..c.history, ..]);
+    signal - present.expand([b, t, dm])
 }
 
 /// Anchoring, fusion and interaction.
@@ -408,4 +424,47 @@ pub fn info_nce<B: Backend>(a: Tensor<B, 3>, z: Tensor<B, 3>, temperature: f32) 
     let forward = -(log_softmax(logits.clone(), 1) * eye.clone()).sum_dim(1).mean();
     let backward = -(log_softmax(logits.transpose(), 1) * eye).sum_dim(1).mean();
     (forward + backward) / 2.0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::TestBackend;
+    use burn::tensor::Distribution;
+
+    #[test]
+    fn a_relative_modality_reads_the_change_since_the_present() {
+        let mut c = SimulatorConfig::preset("tiny").unwrap();
+        c.relative_actions = vec![Modality::BodyPose];
+        c.check().unwrap();
+        let device = Default::default();
+        let t = c.history + c.horizon;
+        let x = Tensor::<TestBackend, 3>::random([2, t, 84], Distribution::Normal(0.0, 1.0), &device);
+        let offset = Tensor::<TestBackend, 3>::random([2, 1, 84], Distribution::Normal(0.0, 5.0), &device);
+        let moved = x.clone() + offset.expand([2, t, 84]);
+        let rel = expert_input(&c, Modality::BodyPose, x.clone());
+        // Where the wearer stands is gone; how they move since the present is all that is left.
+        rel.clone().into_data().assert_approx_eq::<f32>(
+            &expert_input(&c, Modality::BodyPose, moved.clone()).into_data(),
+            burn::tensor::Tolerance::absolute(1e-5),
+        );
+        let present = rel.clone().slice(s![.., c.history - 1..c.history, ..]);
+        assert_eq!(present.abs().max().into_scalar(), 0.0);
+        let step = rel.slice(s![.., c.history..c.history + 1, ..]);
+        let expected = x.clone().slice(s![.., c.history..c.history + 1, ..])
+            - x.clone().slice(s![.., c.history - 1..c.history, ..]);
+        step.into_data()
+            .assert_approx_eq::<f32>(&expected.into_data(), burn::tensor::Tolerance::absolute(1e-5));
+        // A modality not named reads as recorded.
+        let hands = Tensor::<TestBackend, 3>::random([2, t, 144], Distribution::Normal(0.0, 1.0), &device);
+        assert_eq!(expert_input(&c, Modality::HandPose, hands.clone()).into_data(), hands.into_data());
+    }
+
+    #[test]
+    fn relative_actions_must_name_a_modality_with_a_difference() {
+        let mut c = SimulatorConfig::preset("tiny").unwrap();
+        c.relative_actions = vec![Modality::Text];
+        let e = c.check().unwrap_err().to_string();
+        assert!(e.contains("`relative_actions`") && e.contains("`text`"), "{e}");
+    }
 }

@@ -89,6 +89,8 @@ fn train(norm_weight: f64) -> Hidden {
     let _one_at_a_time = GENERATOR.lock().unwrap_or_else(|e| e.into_inner());
     let mut cfg = SimulatorConfig::preset("tiny").unwrap();
     cfg.loss.norm = norm_weight;
+    // These sensors read a level, constant over the clip: relative to the present it is zero.
+    cfg.relative_actions.clear();
     let device = Default::default();
     AB::seed(&device, 0);
     let clips = Clips::new(cfg.clone());

@@ -5,6 +5,7 @@ use burn::prelude::*;
 use model::checkpoint::{self, Part};
 use model::config::SimulatorConfig;
 use model::expert::ModalityEncoder;
+use model::simulator::expert_input;
 use shared_types::{DType, Modality, ModalityMask, Stage, TensorHeader};
 
 use super::{Context, Flow, Handler, Inputs, Outputs, ServiceError, expect_shape, serve};
@@ -73,7 +74,9 @@ struct Encoder<B: Backend> {
 
 impl<B: Backend> Encoder<B> {
     fn encode(&self, signal: Vec<f32>, t: usize) -> Vec<f32> {
-        let x = Tensor::<B, 2>::from_data(TensorData::new(signal, [t, self.m.frame_dim()]), &self.device);
+        let dm = self.m.frame_dim();
+        let x = Tensor::<B, 3>::from_data(TensorData::new(signal, [1, t, dm]), &self.device);
+        let x = expert_input(&self.cfg, self.m, x).reshape([t, dm]);
         let out = self.encoder.forward(x).projected;
         out.into_data().convert::<f32>().to_vec::<f32>().expect("f32 data")
     }
