@@ -1011,35 +1011,14 @@ fn a_robustness_pass_whose_sampler_fails_for_good_ends_the_study_with_its_name()
 /// held-out subject better with its sensors than the same net with every modality masked (which
 /// training also sees, through whole-action dropout).
 ///
-/// Fails today, so it is not in the default run (it also takes 11 minutes on 2 cores). At
-/// 200-300 steps the validation loss with and without sensors agrees to 0.1 %, whatever the
-/// attention layout, initialisation or frame history. At 1000 steps the sensors lower the
-/// validation subject's denoising loss by 4 %, but the held-out subject's sampled MSE is 0.00549
-/// with them against 0.00496 without; on another draw of the world it was 3.5 % lower with them
-/// (docs/BENCHMARKS.md). With the condition tokens scaled to unit RMS (`TokenScale`) the
-/// sensors no longer hurt but do not help: 0.00576 against 0.00575; without L_NORM (λ3 = 0),
-/// 0.00662 against 0.00661. With the tokens centred as well (`TokenNorm`, which lets the
-/// sensors past L_NORM in `model/tests/conditioning.rs`) they hurt again: 0.00772 against
-/// 0.00717. The tiny model's use of the actions does not carry over to a new subject: the same
-/// checkpoint's sensors lower the *training* subjects' sampled MSE by 16 % and raise the
-/// validation subject's by 40 % (docs/BENCHMARKS.md, "The sensors fit the training subjects").
-/// With 3.3x the clips per subject the harm goes, but so does any gain: 1.00-1.01 of the masked
-/// net's MSE on both new subjects at 1000 and at 3000 steps ("More clips per subject").
-/// The world is not short of information: reading the true body turn would cut a
-/// context-only extrapolation's error 6-11x (`services/examples/synth_oracle.rs`). And the
-/// tiny model can learn a pan that only its sensors announce, on images it never saw, at pans
-/// of 1.5 px a frame but not at the 0.25 px typical of this world's 16 px frames
-/// (`model/examples/pan_probe.rs`; docs/BENCHMARKS.md, "A pan only the sensors announce").
-/// A world that turns faster and more often, with 3.3x the clips, does not pass either: on S05
-/// the sensors give 1.07x the masked net's MSE at 1000 steps and 1.29x at 3000; body pose alone
-/// gives 1.00x, and z-scoring each recording by its own statistics 1.05x (same section).
-/// With 22 training subjects instead of 4 the harm goes but no gain comes: 0.98x at 1000 steps
-/// (within its interval) and 0.99x at 3000 ("More subjects"). Nor is it only new subjects: held
-/// out in time instead (`prepare --split-by time`), the last seconds of the training subjects'
-/// recordings sample 0.99x with the sensors, while the clips the net trained on sample 0.85x
-/// ("Held-out clips of the training subjects").
+/// Passes since `tiny` reads hand and body pose relative to the present (`relative_actions`):
+/// 0.004230 with the sensors against 0.004553 masked (0.93), better on 46 of the 51 clips; with
+/// the readings as recorded the sensors made it 3 % worse (docs/BENCHMARKS.md, "Readings
+/// relative to the present", and the sections before it for every recipe that failed). It is
+/// not in the default run: it takes 9 minutes on 2 cores. The margin holds on this fixture's
+/// world; on a second world (seed 2) the same recipe gave parity (0.99).
 #[test]
-#[ignore = "fails today: its recipe gave a held-out MSE of 0.00554 with sensors against 0.00556 without (2026-12-17); run with --ignored (11 minutes)"]
+#[ignore = "slow (9 minutes on 2 cores); run with --ignored. Passes: 0.00423 with the sensors against 0.00455 without (2026-12-21)"]
 fn a_briefly_trained_model_beats_its_no_action_baseline_on_the_held_out_subject() {
     let f = fixture();
     let s = Scratch::new();
