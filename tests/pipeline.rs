@@ -1016,7 +1016,7 @@ fn a_robustness_pass_whose_sampler_fails_for_good_ends_the_study_with_its_name()
 /// the readings as recorded the sensors made it 3 % worse (docs/BENCHMARKS.md, "Readings
 /// relative to the present", and the sections before it for every recipe that failed). It is
 /// not in the default run: it takes 9 minutes on 2 cores. The margin holds on this fixture's
-/// world; on a second world (seed 2) the same recipe gave parity (0.99).
+/// world; on a second world (seed 2) the same recipe gave 0.99 at 1000 steps and 0.98 at 2000.
 #[test]
 #[ignore = "slow (9 minutes on 2 cores); run with --ignored. Passes: 0.00423 with the sensors against 0.00455 without (2026-12-21)"]
 fn a_briefly_trained_model_beats_its_no_action_baseline_on_the_held_out_subject() {
