@@ -118,6 +118,9 @@ fn main() {
     let width: usize = args.next().map_or(8, |a| a.parse().expect("BASE_CHANNELS: a number"));
     let mut cfg = SimulatorConfig::preset("tiny").unwrap();
     cfg.unet.base_channels = width;
+    // The knobs decide what the sensors read (`HEADING` an absolute heading); the preset's
+    // relative readings would take the heading out of two of the four.
+    cfg.relative_actions.clear();
     let device = Default::default();
     AB::seed(&device, 0);
     let opt = OptimConfig { learning_rate: 3e-3, ema_after: 50, ..Default::default() };
