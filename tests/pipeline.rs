@@ -1011,14 +1011,13 @@ fn a_robustness_pass_whose_sampler_fails_for_good_ends_the_study_with_its_name()
 /// held-out subject better with its sensors than the same net with every modality masked (which
 /// training also sees, through whole-action dropout).
 ///
-/// Passes since `tiny` reads hand and body pose relative to the present (`relative_actions`):
-/// 0.004230 with the sensors against 0.004553 masked (0.93), better on 46 of the 51 clips; with
-/// the readings as recorded the sensors made it 3 % worse (docs/BENCHMARKS.md, "Readings
-/// relative to the present", and the sections before it for every recipe that failed). It is
-/// not in the default run: it takes 9 minutes on 2 cores. The margin holds on this fixture's
-/// world; on a second world (seed 2) the same recipe gave 0.99 at 1000 steps and 0.98 at 2000.
+/// 500 steps, since `tiny` reads hand and body pose relative to the present
+/// (`relative_actions`): 0.004607 with the sensors against 0.004728 masked (0.97), better on 48
+/// of the 51 clips. The gain is this world's, not every world's: the same recipe gave 0.93 on a
+/// second world (seed 2) and parity, 0.99, on a third (seed 3); 300 steps gave 0.98 here. With
+/// the readings as recorded the sensors made it worse (docs/BENCHMARKS.md, "Readings relative
+/// to the present", and the sections before it for every recipe that failed).
 #[test]
-#[ignore = "slow (9 minutes on 2 cores); run with --ignored. Passes: 0.00423 with the sensors against 0.00455 without (2026-12-21)"]
 fn a_briefly_trained_model_beats_its_no_action_baseline_on_the_held_out_subject() {
     let f = fixture();
     let s = Scratch::new();
@@ -1026,7 +1025,7 @@ fn a_briefly_trained_model_beats_its_no_action_baseline_on_the_held_out_subject(
     let cfg = s.write(
         "train.toml",
         &format!(
-            "preset = \"tiny\"\nsteps = 1000\nbatch_size = 8\nval_clips = 4\ncheckpoint_every = 1000\nvalidate_every = 1000\nframe_encoder = \"{}\"\n\n[optim]\nlearning_rate = 3e-3\nema_after = 50\n",
+            "preset = \"tiny\"\nsteps = 500\nbatch_size = 8\nval_clips = 4\ncheckpoint_every = 500\nvalidate_every = 500\nframe_encoder = \"{}\"\n\n[optim]\nlearning_rate = 3e-3\nema_after = 50\n",
             frames.display()
         ),
     );
