@@ -219,6 +219,17 @@ fn prepare_by_time_holds_out_the_end_of_every_recording() {
     let o = prepare("0.5", "0.5");
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("together under 1"), "{err}");
+    // So is a held-out subject, which this rule would ignore.
+    let (dir, out) = (dir.to_str().unwrap(), out.to_str().unwrap());
+    let o = s
+        .cmd(&["prepare", "--dir", dir, "--out", out, "--split-by", "time", "--test-subjects", "3"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("`--test-subjects` applies to `--split-by subject` only"),
+        "{err}"
+    );
 }
 
 /// Runs prepare on a damaged copy and returns its error text.

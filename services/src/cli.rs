@@ -291,18 +291,19 @@ pub struct PrepareArgs {
     /// Hold out whole subjects (the paper's protocol) or the end of every recording
     #[arg(long, value_enum, default_value_t = SplitBy::Subject)]
     pub split_by: SplitBy,
-    /// Subjects held out for testing (`--split-by subject`)
-    #[arg(long, value_delimiter = ',', default_value = "5")]
-    pub test_subjects: Vec<u32>,
-    /// Subjects held out for validation (`--split-by subject`)
-    #[arg(long, value_delimiter = ',', default_value = "4")]
-    pub val_subjects: Vec<u32>,
-    /// Share of each recording's span, before the test share, that validates (`--split-by time`)
-    #[arg(long, default_value_t = 0.15)]
-    pub val_share: f64,
-    /// Share at the end of each recording's span that tests (`--split-by time`)
-    #[arg(long, default_value_t = 0.15)]
-    pub test_share: f64,
+    /// Subjects held out for testing (`--split-by subject`; default 5)
+    #[arg(long, value_delimiter = ',')]
+    pub test_subjects: Option<Vec<u32>>,
+    /// Subjects held out for validation (`--split-by subject`; default 4)
+    #[arg(long, value_delimiter = ',')]
+    pub val_subjects: Option<Vec<u32>>,
+    /// Share of each recording's span, before the test share, that validates (`--split-by time`;
+    /// default 0.15)
+    #[arg(long)]
+    pub val_share: Option<f64>,
+    /// Share at the end of each recording's span that tests (`--split-by time`; default 0.15)
+    #[arg(long)]
+    pub test_share: Option<f64>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]

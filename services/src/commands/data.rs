@@ -79,6 +79,44 @@ fn sources(args: &PrepareArgs) -> Result<Vec<Source>> {
         .collect()
 }
 
+/// The split `prepare`'s flags ask for. A flag of the other rule is refused, not ignored.
+fn split_rule(args: &PrepareArgs) -> Result<SplitRule> {
+    let (this, other, given) = match args.split_by {
+        SplitBy::Subject => (
+            "subject",
+            "time",
+            [("--val-share", args.val_share.is_some()), ("--test-share", args.test_share.is_some())],
+        ),
+        SplitBy::Time => (
+            "time",
+            "subject",
+            [
+                ("--test-subjects", args.test_subjects.is_some()),
+                ("--val-subjects", args.val_subjects.is_some()),
+            ],
+        ),
+    };
+    if let Some((flag, _)) = given.iter().find(|(_, g)| *g) {
+        bail!("`{flag}` applies to `--split-by {other}` only, and this run splits by {this}");
+    }
+    Ok(match args.split_by {
+        // SplitRule's default: subject 5 tests, subject 4 validates.
+        SplitBy::Subject => SplitRule::Subject {
+            test_subjects: args.test_subjects.clone().unwrap_or_else(|| vec![5]),
+            val_subjects: args.val_subjects.clone().unwrap_or_else(|| vec![4]),
+        },
+        SplitBy::Time => {
+            let (val, test) = (args.val_share.unwrap_or(0.15), args.test_share.unwrap_or(0.15));
+            if [val, test].iter().any(|s| !(0.0..1.0).contains(s)) || val + test >= 1.0 {
+                bail!(
+                    "`--val-share {val}` and `--test-share {test}`: expected each in [0, 1) and together under 1, so something trains"
+                );
+            }
+            SplitRule::Time { val, test }
+        }
+    })
+}
+
 pub fn prepare(args: PrepareArgs) -> Result<ExitCode> {
     let sources = sources(&args)?;
     // The dataset replaces `--out` when it is written: never a recording or video it reads.
@@ -104,24 +142,8 @@ pub fn prepare(args: PrepareArgs) -> Result<ExitCode> {
         history: args.history,
         horizon: args.horizon,
         stride: args.stride,
-        split: match args.split_by {
-            SplitBy::Subject => SplitRule::Subject {
-                test_subjects: args.test_subjects.clone(),
-                val_subjects: args.val_subjects.clone(),
-            },
-            SplitBy::Time => SplitRule::Time { val: args.val_share, test: args.test_share },
-        },
+        split: split_rule(&args)?,
     };
-    let shares = [args.val_share, args.test_share];
-    if args.split_by == SplitBy::Time
-        && (shares.iter().any(|s| !(0.0..1.0).contains(s)) || shares.iter().sum::<f64>() >= 1.0)
-    {
-        bail!(
-            "`--val-share {}` and `--test-share {}`: expected each in [0, 1) and together under 1, so something trains",
-            args.val_share,
-            args.test_share
-        );
-    }
     if opts.size < 8 || opts.fps <= 0.0 || opts.history == 0 || opts.horizon == 0 || opts.stride == 0 {
         bail!("`--size` must be at least 8 and `--fps`, `--history`, `--horizon`, `--stride` positive");
     }
