@@ -85,17 +85,35 @@ pub struct ClipScores {
     pub modalities: String,
 }
 
-/// Scores `predicted` against `truth`, both `[F, 3, H, W]` u8.
-pub fn score_clip(
-    clip_id: u64,
-    predicted: &[u8],
-    truth: &[u8],
-    frames: usize,
-    h: usize,
-    w: usize,
-) -> ClipScores {
-    let (p, t) = (to_unit(predicted), to_unit(truth));
-    let n = 3 * h * w;
+/// One clip's pixels, u8 `[F, 3, H, W]`: the predicted and the true future, and the context
+/// frames before them where they are known.
+#[derive(Debug, Clone, Copy)]
+pub struct ClipPixels<'a> {
+    pub context: Option<&'a [u8]>,
+    pub predicted: &'a [u8],
+    pub truth: &'a [u8],
+    /// Predicted (and true) frames.
+    pub frames: usize,
+    pub height: usize,
+    pub width: usize,
+}
+
+impl ClipPixels<'_> {
+    /// Values in one frame.
+    pub fn frame_len(&self) -> usize {
+        3 * self.height * self.width
+    }
+
+    /// Context frames (0 where the context is not known).
+    pub fn context_frames(&self) -> usize {
+        self.context.map_or(0, |c| c.len() / self.frame_len())
+    }
+}
+
+/// Scores the predicted frames against the true ones (the context is not scored).
+pub fn score_clip(clip_id: u64, clip: &ClipPixels) -> ClipScores {
+    let (p, t) = (to_unit(clip.predicted), to_unit(clip.truth));
+    let (frames, h, w, n) = (clip.frames, clip.height, clip.width, clip.frame_len());
     let mut s = ClipScores {
         clip_id,
         mse: 0.0,
@@ -219,7 +237,8 @@ mod tests {
     #[test]
     fn identical_frames_score_perfectly() {
         let a: Vec<u8> = (0..2 * 3 * 16 * 16).map(|i| (i * 7 % 256) as u8).collect();
-        let s = score_clip(3, &a, &a, 2, 16, 16);
+        let pixels = ClipPixels { context: None, predicted: &a, truth: &a, frames: 2, height: 16, width: 16 };
+        let s = score_clip(3, &pixels);
         assert_eq!(s.mse, 0.0);
         assert_eq!(s.psnr, 100.0);
         assert!((s.ssim - 1.0).abs() < 1e-12);

@@ -7,7 +7,7 @@ use std::path::Path;
 
 use anyhow::Result;
 use burn::prelude::*;
-use model::metrics::Fvd;
+use model::metrics::{ClipPixels, Fvd};
 use model::perceptual::{I3d, Lpips, frechet_distance, i3d, lpips};
 use serde::{Deserialize, Serialize};
 
@@ -84,16 +84,10 @@ impl Perceptual {
         Ok(me)
     }
 
-    /// LPIPS of each predicted frame against its true frame (u8 `[F, 3, H, W]`).
-    pub fn frame_lpips(
-        &mut self,
-        pred: &[u8],
-        truth: &[u8],
-        f: usize,
-        h: usize,
-        w: usize,
-    ) -> Option<Vec<f64>> {
+    /// LPIPS of each predicted frame against its true frame.
+    pub fn frame_lpips(&mut self, clip: &ClipPixels) -> Option<Vec<f64>> {
         let net = self.lpips.as_ref()?;
+        let (f, h, w) = (clip.frames, clip.height, clip.width);
         if h < lpips::MIN_SIZE || w < lpips::MIN_SIZE {
             self.notes.push(format!(
                 "LPIPS not computed: AlexNet needs frames of at least {0}x{0} pixels; these are {w}x{h}",
@@ -103,26 +97,16 @@ impl Perceptual {
             return None;
         }
         let unit = |p: &[u8]| images(p, [f, 3, h, w]).div_scalar(127.5).sub_scalar(1.0);
-        let d = net.distance(unit(pred), unit(truth));
+        let d = net.distance(unit(clip.predicted), unit(clip.truth));
         Some(d.into_data().convert::<f64>().to_vec().expect("f64"))
     }
 
     /// Adds one clip to FVD: context then predicted frames against context then true frames.
     /// Returns its features where it has them.
-    #[allow(clippy::too_many_arguments)]
-    pub fn add_clip(
-        &mut self,
-        clip_id: u64,
-        context: Option<&[u8]>,
-        pred: &[u8],
-        truth: &[u8],
-        f: usize,
-        h: usize,
-        w: usize,
-    ) -> Option<ClipFeatures> {
+    pub fn add_clip(&mut self, clip_id: u64, clip: &ClipPixels) -> Option<ClipFeatures> {
         let net = self.i3d.as_ref()?;
-        let context = context.unwrap_or(&[]);
-        let frames = context.len() / (3 * h * w) + f;
+        let (context, h, w) = (clip.context.unwrap_or(&[]), clip.height, clip.width);
+        let frames = clip.context_frames() + clip.frames;
         if frames < i3d::MIN_FRAMES {
             if self.frames == 0 {
                 self.notes.push(format!(
@@ -138,9 +122,10 @@ impl Perceptual {
         let features = |p: &[u8]| -> Vec<f64> {
             net.features(video(p)).into_data().convert::<f64>().to_vec().expect("f64")
         };
-        let clip = ClipFeatures { clip_id, frames, fake: features(pred), real: features(truth) };
-        self.restore(&clip);
-        Some(clip)
+        let added =
+            ClipFeatures { clip_id, frames, fake: features(clip.predicted), real: features(clip.truth) };
+        self.restore(&added);
+        Some(added)
     }
 
     /// Forgets the features added so far.
@@ -227,13 +212,21 @@ mod tests {
         for clip in 0..3 {
             let truth = frames(f, s, clip as f64);
             let pred = frames(f, s, clip as f64 + 0.3);
-            let lp = p.frame_lpips(&pred, &truth, f, s, s).expect("LPIPS");
+            let context = frames(4, s, clip as f64 - 1.0);
+            let pixels = ClipPixels {
+                context: Some(&context),
+                predicted: &pred,
+                truth: &truth,
+                frames: f,
+                height: s,
+                width: s,
+            };
+            let lp = p.frame_lpips(&pixels).expect("LPIPS");
             assert_eq!(lp.len(), f);
             assert!(lp.iter().all(|&d| d > 0.0 && d < 1.5), "{lp:?}");
-            assert!(p.frame_lpips(&truth, &truth, f, s, s).unwrap().iter().all(|d| d.abs() < 1e-6));
-            saved.push(
-                p.add_clip(clip, Some(&frames(4, s, clip as f64 - 1.0)), &pred, &truth, f, s, s).unwrap(),
-            );
+            let same = ClipPixels { predicted: &truth, ..pixels };
+            assert!(p.frame_lpips(&same).unwrap().iter().all(|d| d.abs() < 1e-6));
+            saved.push(p.add_clip(clip, &pixels).unwrap());
         }
         let fvd = p.fvd().expect("FVD");
         assert_eq!((fvd.clips, fvd.frames), (3, 12));
@@ -250,7 +243,9 @@ mod tests {
         assert!(fvd.fvd > 0.0 && fvd.fvd.is_finite(), "{fvd:?}");
         assert!(p.notes.iter().any(|n| n.contains("below 401")), "{:?}", p.notes);
         // Frames too small for AlexNet: a note, not a crash.
-        assert!(p.frame_lpips(&frames(1, 16, 0.0), &frames(1, 16, 1.0), 1, 16, 16).is_none());
+        let (a, b) = (frames(1, 16, 0.0), frames(1, 16, 1.0));
+        let small = ClipPixels { context: None, predicted: &a, truth: &b, frames: 1, height: 16, width: 16 };
+        assert!(p.frame_lpips(&small).is_none());
         assert!(p.notes.iter().any(|n| n.contains("at least 31x31")), "{:?}", p.notes);
     }
 }

@@ -4,7 +4,7 @@
 use std::fmt::Write as _;
 use std::path::Path;
 
-use model::metrics::{ClipScores, Estimate, summarize};
+use model::metrics::{ClipPixels, ClipScores, Estimate, summarize};
 use shared_types::pipeline::Pipeline;
 
 use crate::plot::{Canvas, Series, line_plot};
@@ -15,44 +15,27 @@ pub const MAX_STRIPS: usize = 24;
 const SCALE: usize = 4;
 
 /// `strips/clip_<id>.png` for a scored clip (the scorer writes at most [`MAX_STRIPS`] a run).
-#[allow(clippy::too_many_arguments)]
-pub fn write_clip_strip(
-    dir: &Path,
-    s: &ClipScores,
-    context: Option<&[u8]>,
-    pred: &[u8],
-    truth: &[u8],
-    f: usize,
-    h: usize,
-    w: usize,
-) -> std::io::Result<()> {
+pub fn write_clip_strip(dir: &Path, s: &ClipScores, clip: &ClipPixels) -> std::io::Result<()> {
     let strips = dir.join("strips");
     std::fs::create_dir_all(&strips)?;
     let title = format!("clip {}  mse {:.4}  psnr {:.1}  {}", s.clip_id, s.mse, s.psnr, s.modalities);
-    write_strip(&strips.join(format!("clip_{}.png", s.clip_id)), &title, context, pred, truth, f, h, w)
+    write_strip(&strips.join(format!("clip_{}.png", s.clip_id)), &title, clip)
 }
 
-/// A PNG of one clip: a row of context frames, one of predicted, one of true frames (u8 CHW).
-#[allow(clippy::too_many_arguments)]
-pub fn write_strip(
-    path: &Path,
-    title: &str,
-    context: Option<&[u8]>,
-    pred: &[u8],
-    truth: &[u8],
-    f: usize,
-    h: usize,
-    w: usize,
-) -> std::io::Result<()> {
-    let n = 3 * h * w;
-    let hx = context.map_or(0, |c| c.len() / n);
+/// A PNG of one clip: a row of context frames, one of predicted, one of true frames.
+pub fn write_strip(path: &Path, title: &str, clip: &ClipPixels) -> std::io::Result<()> {
+    let (f, h, w, n) = (clip.frames, clip.height, clip.width, clip.frame_len());
+    let hx = clip.context_frames();
     let (cell_w, cell_h) = (w * SCALE + 4, h * SCALE + 4);
     let label = 96;
     let cols = f.max(hx);
     let mut c = Canvas::new(label + cols * cell_w, 3 * cell_h + 16);
     c.text(2, 2, title, [0, 0, 0]);
-    let rows: [(&str, Option<&[u8]>, usize); 3] =
-        [("context", context, hx), ("predicted", Some(pred), f), ("truth", Some(truth), f)];
+    let rows: [(&str, Option<&[u8]>, usize); 3] = [
+        ("context", clip.context, hx),
+        ("predicted", Some(clip.predicted), f),
+        ("truth", Some(clip.truth), f),
+    ];
     for (r, (name, data, count)) in rows.iter().enumerate() {
         let y = 16 + r * cell_h;
         c.text(2, (y + cell_h / 2) as i64, name, [0, 0, 0]);

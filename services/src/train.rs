@@ -25,7 +25,7 @@ use model::checkpoint::{self, Part};
 use model::config::SimulatorConfig;
 use model::diffusion::{HIDING_SIGNAL, Noise, SamplerConfig};
 use model::frame_encoder::{FrameEncoder, LatentSpread, latent_spread};
-use model::metrics;
+use model::metrics::{self, ClipPixels};
 use model::parallel::DataParallel;
 use model::simulator::{Batch, Simulator};
 use model::training::{OptimConfig, StepLosses, Trainer};
@@ -517,7 +517,15 @@ fn write_sample<B: AutodiffBackend>(
     std::fs::create_dir_all(&dir)?;
     let title = format!("step {}  clip {clip}", trainer.step);
     let path = dir.join(format!("step_{:06}.png", trainer.step));
-    crate::report::write_strip(&path, &title, Some(&context), &pred, &truth, cfg.horizon, size, size)
+    let pixels = ClipPixels {
+        context: Some(&context),
+        predicted: &pred,
+        truth: &truth,
+        frames: cfg.horizon,
+        height: size,
+        width: size,
+    };
+    crate::report::write_strip(&path, &title, &pixels)
         .with_context(|| format!("cannot write `{}`", path.display()))
 }
 

@@ -10,7 +10,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::time::Duration;
 
-use model::metrics::{ClipScores, score_clip};
+use model::metrics::{ClipPixels, ClipScores, score_clip};
 use serde::{Deserialize, Serialize};
 use shared_types::topic::TopicKind;
 use shared_types::{DType, Stage, TensorHeader};
@@ -214,7 +214,6 @@ impl Scorer<'_> {
         }
         let started = now_ns();
         let dims = h.shape();
-        let (f, hh, ww) = (dims[0], dims[2], dims[3]);
         if truth.len() != pred.len() {
             return Err(ServiceError::Failed(format!(
                 "clip {clip}: {} predicted values but {} true ones; the sampler and ingest disagree on the clip size",
@@ -222,11 +221,19 @@ impl Scorer<'_> {
                 truth.len()
             )));
         }
-        let mut scores = score_clip(clip, &pred, &truth, f, hh, ww);
+        let context = self.context.remove(&clip);
+        let pixels = ClipPixels {
+            context: context.as_deref(),
+            predicted: &pred,
+            truth: &truth,
+            frames: dims[0],
+            height: dims[2],
+            width: dims[3],
+        };
+        let mut scores = score_clip(clip, &pixels);
         scores.modalities = h.mask().to_string();
-        scores.frame_lpips = self.perceptual.frame_lpips(&pred, &truth, f, hh, ww);
-        let context = self.context.get(&clip).map(Vec::as_slice);
-        if let Some(features) = self.perceptual.add_clip(clip, context, &pred, &truth, f, hh, ww) {
+        scores.frame_lpips = self.perceptual.frame_lpips(&pixels);
+        if let Some(features) = self.perceptual.add_clip(clip, &pixels) {
             self.features.append(&serde_json::to_string(&features).expect("serializable"))?;
         }
         let mut hdr = h;
@@ -240,20 +247,8 @@ impl Scorer<'_> {
         let report_dir = self.ctx.pipeline.run.report.as_ref();
         if let Some(dir) = report_dir.filter(|_| self.strips < crate::report::MAX_STRIPS) {
             self.strips += 1;
-            let context = self.context.remove(&clip);
-            crate::report::write_clip_strip(
-                dir,
-                &report.scores,
-                context.as_deref(),
-                &pred,
-                &truth,
-                f,
-                hh,
-                ww,
-            )
-            .map_err(|e| ServiceError::Failed(format!("cannot write the strip of clip {clip}: {e}")))?;
-        } else {
-            self.context.remove(&clip);
+            crate::report::write_clip_strip(dir, &report.scores, &pixels)
+                .map_err(|e| ServiceError::Failed(format!("cannot write the strip of clip {clip}: {e}")))?;
         }
         self.journal.append(&serde_json::to_string(&report).expect("serializable"))?;
         self.scored.insert(clip);
