@@ -118,6 +118,7 @@ fn split_rule(args: &PrepareArgs) -> Result<SplitRule> {
 }
 
 pub fn prepare(args: PrepareArgs) -> Result<ExitCode> {
+    let split = split_rule(&args)?;
     let sources = sources(&args)?;
     // The dataset replaces `--out` when it is written: never a recording or video it reads.
     if let Ok(out) = args.out.canonicalize() {
@@ -142,7 +143,7 @@ pub fn prepare(args: PrepareArgs) -> Result<ExitCode> {
         history: args.history,
         horizon: args.horizon,
         stride: args.stride,
-        split: split_rule(&args)?,
+        split,
     };
     if opts.size < 8 || opts.fps <= 0.0 || opts.history == 0 || opts.horizon == 0 || opts.stride == 0 {
         bail!("`--size` must be at least 8 and `--fps`, `--history`, `--horizon`, `--stride` positive");
