@@ -2,11 +2,12 @@
 //! by what the sensors say, so a model that predicts them must have read the sensors through
 //! the experts, fusion, interaction and the UNet's cross-attention.
 //!
-//! A test binary of its own: burn's CPU backend draws parameters and dropout masks from one
-//! process-wide generator, so seeding it makes the run reproducible only where no other test
-//! draws from it at the same time.
+//! burn's CPU backend draws parameters and dropout masks from one process-wide generator, so
+//! seeding it makes a run reproducible only where no other training draws from it at the same
+//! time. Each test therefore trains in a process of its own ([`in_own_process`]), and the two
+//! run side by side on two cores.
 
-use std::sync::Mutex;
+use std::process::Command;
 
 use burn::backend::Autodiff;
 use burn::module::AutodiffModule;
@@ -19,8 +20,26 @@ use model::training::{OptimConfig, Trainer};
 type B = burn::backend::Flex;
 type AB = Autodiff<B>;
 
-/// Serialises the tests of this binary around the backend's generator.
-static GENERATOR: Mutex<()> = Mutex::new(());
+/// Set in the process a test re-runs itself in.
+const CHILD: &str = "MMSIM_CONDITIONING_CHILD";
+
+/// In the test process: runs `test` alone in a new process of this binary, fails if it fails,
+/// and returns true. In that new process: returns false, so the test's body runs there.
+fn in_own_process(test: &str) -> bool {
+    if std::env::var_os(CHILD).is_some() {
+        return false;
+    }
+    let exe = std::env::current_exe().expect("the test binary's path");
+    let out = Command::new(exe)
+        .args([test, "--exact", "--nocapture", "--test-threads", "1"])
+        .env(CHILD, "1")
+        .output()
+        .expect("the test binary runs");
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success() && text.contains("1 passed"), "`{test}` in its own process:\n{text}");
+    eprint!("{text}");
+    true
+}
 
 /// The two clips (every signal +1 → the future brightens by 0.5; −1 → it darkens).
 struct Clips {
@@ -86,7 +105,6 @@ struct Hidden {
 /// no-action baseline, which training also sees through whole-action dropout) and with each
 /// clip given the other's sensors.
 fn train(norm_weight: f64) -> Hidden {
-    let _one_at_a_time = GENERATOR.lock().unwrap_or_else(|e| e.into_inner());
     let mut cfg = SimulatorConfig::preset("tiny").unwrap();
     cfg.loss.norm = norm_weight;
     // These sensors read a level, constant over the clip: relative to the present it is zero.
@@ -126,20 +144,25 @@ fn assert_read(l: Hidden) {
     assert!(l.with < 0.6 * l.swapped, "with the sensors {} is not 40 % below swapped {}", l.with, l.swapped);
 }
 
-/// λ3 = 0. Measured: with the sensors 2.90e-3, masked 4.39e-3, swapped 7.49e-3 (2.35e-3,
-/// 3.82e-3, 6.43e-3 before the tokens were centred, when two other initialisations gave 0.55
-/// and 0.62 of masked, 0.39 and 0.42 of swapped: docs/BENCHMARKS.md).
+/// λ3 = 0. Measured (2026-12-21): with the sensors 2.57e-3, masked 4.40e-3, swapped 6.92e-3,
+/// 0.59 of masked and 0.37 of swapped (2.35e-3, 3.82e-3, 6.43e-3 before the tokens were
+/// centred, when two other initialisations gave 0.55 and 0.62 of masked, 0.39 and 0.42 of
+/// swapped: docs/BENCHMARKS.md).
 #[test]
 fn the_sensors_carry_what_the_frames_cannot_show() {
-    assert_read(train(0.0));
+    if !in_own_process("the_sensors_carry_what_the_frames_cannot_show") {
+        assert_read(train(0.0));
+    }
 }
 
 /// The same at the paper's weight (λ3 = 0.1), where `L_NORM` pulls every interaction vector,
-/// the tokens the UNet attends to, toward the frame change (0.003-0.011 here). Measured: 2.52e-3
-/// with the sensors, 5.57e-3 masked, 8.15e-3 swapped. Before the UNet centred its tokens
+/// the tokens the UNet attends to, toward the frame change (0.003-0.011 here). Measured
+/// (2026-12-21): 2.82e-3 with the sensors, 4.57e-3 masked, 6.69e-3 swapped. Before the UNet centred its tokens
 /// (`TokenNorm`): 4.043e-3, 4.057e-3, 4.077e-3 — the sensors were silenced. Seeds 1 and 2 give
 /// 0.57 and 0.45 of masked, 0.31 and 0.34 of swapped (λ3 = 0: 0.52 and 0.49, 0.35 and 0.33).
 #[test]
 fn the_sensors_carry_what_the_frames_cannot_show_at_the_papers_norm_weight() {
-    assert_read(train(0.1));
+    if !in_own_process("the_sensors_carry_what_the_frames_cannot_show_at_the_papers_norm_weight") {
+        assert_read(train(0.1));
+    }
 }
