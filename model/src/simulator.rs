@@ -438,10 +438,10 @@ mod tests {
         c.relative_actions = vec![Modality::BodyPose];
         c.check().unwrap();
         let device = Default::default();
-        let t = c.history + c.horizon;
-        let x = Tensor::<TestBackend, 3>::random([2, t, 84], Distribution::Normal(0.0, 1.0), &device);
-        let offset = Tensor::<TestBackend, 3>::random([2, 1, 84], Distribution::Normal(0.0, 5.0), &device);
-        let moved = x.clone() + offset.expand([2, t, 84]);
+        let (t, dm) = (c.history + c.horizon, Modality::BodyPose.frame_dim());
+        let x = Tensor::<TestBackend, 3>::random([2, t, dm], Distribution::Normal(0.0, 1.0), &device);
+        let offset = Tensor::<TestBackend, 3>::random([2, 1, dm], Distribution::Normal(0.0, 5.0), &device);
+        let moved = x.clone() + offset.expand([2, t, dm]);
         let rel = expert_input(&c, Modality::BodyPose, x.clone());
         // Where the wearer stands is gone; how they move since the present is all that is left.
         rel.clone().into_data().assert_approx_eq::<f32>(
@@ -456,7 +456,9 @@ mod tests {
         step.into_data()
             .assert_approx_eq::<f32>(&expected.into_data(), burn::tensor::Tolerance::absolute(1e-5));
         // A modality not named reads as recorded.
-        let hands = Tensor::<TestBackend, 3>::random([2, t, 144], Distribution::Normal(0.0, 1.0), &device);
+        let hands_dim = Modality::HandPose.frame_dim();
+        let hands =
+            Tensor::<TestBackend, 3>::random([2, t, hands_dim], Distribution::Normal(0.0, 1.0), &device);
         assert_eq!(expert_input(&c, Modality::HandPose, hands.clone()).into_data(), hands.into_data());
     }
 

@@ -157,8 +157,8 @@ fn the_sensors_carry_what_the_frames_cannot_show() {
 
 /// The same at the paper's weight (λ3 = 0.1), where `L_NORM` pulls every interaction vector,
 /// the tokens the UNet attends to, toward the frame change (0.003-0.011 here). Measured
-/// (2026-12-21): 2.82e-3 with the sensors, 4.57e-3 masked, 6.69e-3 swapped. Before the UNet centred its tokens
-/// (`TokenNorm`): 4.043e-3, 4.057e-3, 4.077e-3 — the sensors were silenced. Seeds 1 and 2 give
+/// (2026-12-21): 2.82e-3 with the sensors, 4.57e-3 masked, 6.69e-3 swapped. Before the UNet
+/// centred its tokens (`TokenNorm`): 4.043e-3, 4.057e-3, 4.077e-3 — the sensors were silenced. Seeds 1 and 2 give
 /// 0.57 and 0.45 of masked, 0.31 and 0.34 of swapped (λ3 = 0: 0.52 and 0.49, 0.35 and 0.33).
 #[test]
 fn the_sensors_carry_what_the_frames_cannot_show_at_the_papers_norm_weight() {
