@@ -1,11 +1,6 @@
-//! The tiny preset overfits one clip: its loss falls by 10x in 500 steps.
-//!
-//! A test binary of its own, seeded: burn's CPU backend draws parameters and dropout masks from
-//! one process-wide generator, so beside other tests drawing from it the initialisation (and
-//! with it the final loss) changed from run to run: one run in the library's tests ended at
-//! 0.445 from 3.00, short of the 10x.
+//! The tiny preset has the capacity to fit what it sees: on one clip its loss falls by 10x in
+//! 500 steps.
 
-use burn::backend::Autodiff;
 use burn::module::AutodiffModule;
 use burn::prelude::*;
 use model::config::SimulatorConfig;
@@ -13,8 +8,7 @@ use model::diffusion::Noise;
 use model::simulator::Batch;
 use model::training::{OptimConfig, Trainer};
 
-type B = burn::backend::Flex;
-type AB = Autodiff<B>;
+use crate::{AB, in_own_process};
 
 /// The online model's total loss on `b`, averaged over a fixed grid of timesteps with fixed
 /// noise, so that two measurements compare.
@@ -63,6 +57,9 @@ fn smooth_clip(cfg: &SimulatorConfig, device: &Device<AB>) -> Batch<AB> {
 
 #[test]
 fn the_tiny_preset_overfits_one_clip() {
+    if in_own_process(module_path!(), "the_tiny_preset_overfits_one_clip") {
+        return;
+    }
     let cfg = SimulatorConfig::preset("tiny").unwrap();
     let device = Default::default();
     AB::seed(&device, 0);

@@ -1,15 +1,7 @@
 //! The conditioning pathway, isolated: two clips with the same context whose futures differ only
 //! by what the sensors say, so a model that predicts them must have read the sensors through
 //! the experts, fusion, interaction and the UNet's cross-attention.
-//!
-//! burn's CPU backend draws parameters and dropout masks from one process-wide generator, so
-//! seeding it makes a run reproducible only where no other training draws from it at the same
-//! time. Each test therefore trains in a process of its own ([`in_own_process`]), and the two
-//! run side by side on two cores.
 
-use std::process::Command;
-
-use burn::backend::Autodiff;
 use burn::module::AutodiffModule;
 use burn::prelude::*;
 use model::config::SimulatorConfig;
@@ -17,29 +9,7 @@ use model::diffusion::{HIDING_SIGNAL, Noise};
 use model::simulator::Batch;
 use model::training::{OptimConfig, Trainer};
 
-type B = burn::backend::Flex;
-type AB = Autodiff<B>;
-
-/// Set in the process a test re-runs itself in.
-const CHILD: &str = "MMSIM_CONDITIONING_CHILD";
-
-/// In the test process: runs `test` alone in a new process of this binary, fails if it fails,
-/// and returns true. In that new process: returns false, so the test's body runs there.
-fn in_own_process(test: &str) -> bool {
-    if std::env::var_os(CHILD).is_some() {
-        return false;
-    }
-    let exe = std::env::current_exe().expect("the test binary's path");
-    let out = Command::new(exe)
-        .args([test, "--exact", "--nocapture", "--test-threads", "1"])
-        .env(CHILD, "1")
-        .output()
-        .expect("the test binary runs");
-    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
-    assert!(out.status.success() && text.contains("1 passed"), "`{test}` in its own process:\n{text}");
-    eprint!("{text}");
-    true
-}
+use crate::{AB, B, in_own_process};
 
 /// The two clips (every signal +1 → the future brightens by 0.5; −1 → it darkens).
 struct Clips {
@@ -150,7 +120,7 @@ fn assert_read(l: Hidden) {
 /// swapped: docs/BENCHMARKS.md).
 #[test]
 fn the_sensors_carry_what_the_frames_cannot_show() {
-    if !in_own_process("the_sensors_carry_what_the_frames_cannot_show") {
+    if !in_own_process(module_path!(), "the_sensors_carry_what_the_frames_cannot_show") {
         assert_read(train(0.0));
     }
 }
@@ -162,7 +132,10 @@ fn the_sensors_carry_what_the_frames_cannot_show() {
 /// 0.57 and 0.45 of masked, 0.31 and 0.34 of swapped (λ3 = 0: 0.52 and 0.49, 0.35 and 0.33).
 #[test]
 fn the_sensors_carry_what_the_frames_cannot_show_at_the_papers_norm_weight() {
-    if !in_own_process("the_sensors_carry_what_the_frames_cannot_show_at_the_papers_norm_weight") {
+    if !in_own_process(
+        module_path!(),
+        "the_sensors_carry_what_the_frames_cannot_show_at_the_papers_norm_weight",
+    ) {
         assert_read(train(0.1));
     }
 }
