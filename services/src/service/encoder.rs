@@ -53,11 +53,11 @@ impl OnBackend for Job<'_> {
         let encoder = ModalityEncoder::<B>::new(m, &cfg.expert, cfg.feature_dim, &device);
         let encoder = checkpoint::load_module(encoder, &dir.join(Part::Encoder(m).file_name()))
             .map_err(|e| ServiceError::Failed(e.to_string()))?;
-        let (inputs, mut outputs) = ctx.ports()?;
         let mut handler = Encoder { encoder, cfg, m, device, ended: false };
-        // Warm up (kernels, allocations) before announcing readiness: a swap waits for it.
+        // Warm up (kernels, allocations) before subscribing (see `Context::ports`).
         let t = handler.cfg.history + handler.cfg.horizon;
         let _ = handler.encode(vec![0.0; t * m.frame_dim()], t);
+        let (inputs, mut outputs) = ctx.ports()?;
         ctx.mark_ready()?;
         outputs.handshake()?;
         serve(&inputs, &mut outputs, &mut handler)

@@ -66,41 +66,42 @@ impl OnBackend for Job<'_> {
         let frame_encoder = cfg.frame_encoder.init::<B>(&device);
         let frame_encoder = checkpoint::load_module(frame_encoder, &dir.join(Part::FrameEncoder.file_name()))
             .map_err(fail)?;
-        let (inputs, mut outputs) = ctx.ports()?;
-        let mut feature_inputs = BTreeMap::new();
-        let mut context_input = None;
-        for (i, s) in inputs.subs.iter().enumerate() {
-            match TopicKind::of(s.topic()) {
-                TopicKind::Feature(m) => match cfg.modality_index(m) {
-                    Some(k) => {
-                        feature_inputs.insert(i, k);
-                    }
-                    None => tracing::warn!(
-                        topic = s.topic(),
-                        "the model has no `{m}` encoder; its features are ignored"
-                    ),
-                },
-                TopicKind::VideoContext => context_input = Some(i),
-                _ => tracing::warn!(topic = s.topic(), "fusion ignores this input"),
-            }
-        }
-        let context_input = context_input
-            .ok_or_else(|| ServiceError::Failed("fusion needs `video/context` as an input".into()))?;
         let mut service = FusionService {
             deadline: Duration::from_millis(ctx.pipeline.run.deadline_ms),
             cfg,
             fusion,
             frame_encoder,
             device,
-            feature_inputs,
-            context_input,
+            feature_inputs: BTreeMap::new(),
+            context_input: 0, // set once subscribed, below
             pending: BTreeMap::new(),
             fused: BTreeSet::new(),
             ended: false,
         };
-        // Warm up on an empty clip.
+        // Warm up on an empty clip, before subscribing (see `Context::ports`).
         let (h, s) = (service.cfg.history, service.cfg.image_size);
         let _ = service.fuse_tensors(&vec![0u8; h * 3 * s * s], &vec![None; service.cfg.modalities.len()]);
+        let (inputs, mut outputs) = ctx.ports()?;
+        for (i, s) in inputs.subs.iter().enumerate() {
+            match TopicKind::of(s.topic()) {
+                TopicKind::Feature(m) => match service.cfg.modality_index(m) {
+                    Some(k) => {
+                        service.feature_inputs.insert(i, k);
+                    }
+                    None => tracing::warn!(
+                        topic = s.topic(),
+                        "the model has no `{m}` encoder; its features are ignored"
+                    ),
+                },
+                TopicKind::VideoContext => {}
+                _ => tracing::warn!(topic = s.topic(), "fusion ignores this input"),
+            }
+        }
+        service.context_input = inputs
+            .subs
+            .iter()
+            .position(|s| TopicKind::of(s.topic()) == TopicKind::VideoContext)
+            .ok_or_else(|| ServiceError::Failed("fusion needs `video/context` as an input".into()))?;
         ctx.mark_ready()?;
         outputs.handshake()?;
         serve(&inputs, &mut outputs, &mut service)

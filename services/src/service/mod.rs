@@ -127,6 +127,11 @@ impl Context {
     }
 
     /// Opens the declared inputs (as planned consumer) and outputs, and the control port.
+    ///
+    /// A service calls it once its slow setup (weights, warm-up) is done: once subscribed it
+    /// must read, since a publisher that finds its buffer full for `stall_timeout_ms` skips it.
+    /// (Subscribed first, a sampler warming up on a loaded machine lost 3 of 16 clips so.) Its
+    /// publishers wait up to [`HANDSHAKE_TIMEOUT`] for it to subscribe.
     pub fn ports(&self) -> Result<(Inputs, Outputs), ServiceError> {
         let mut subs = Vec::new();
         for t in &self.config.inputs {

@@ -91,12 +91,6 @@ impl OnBackend for Job<'_> {
             .with_kernels(crate::backend::fast_settings(self.spec));
         let unet = checkpoint::load_module(cfg.unet.init::<B>(&device), &dir.join(Part::Unet.file_name()))
             .map_err(fail)?;
-        let (inputs, mut outputs) = ctx.ports()?;
-        let condition_input = inputs
-            .subs
-            .iter()
-            .position(|s| TopicKind::of(s.topic()) == TopicKind::Condition)
-            .ok_or_else(|| ServiceError::Failed("the sampler needs `condition` as an input".into()))?;
         let model = Model {
             schedule: Schedule::cosine(cfg.diffusion.timesteps),
             sampler: SamplerConfig {
@@ -111,9 +105,15 @@ impl OnBackend for Job<'_> {
         };
         let (h, sz, k, d) =
             (model.cfg.history, model.cfg.image_size, model.cfg.condition_tokens(), model.cfg.feature_dim);
-        // Warm up with one denoising step on zeros.
+        // Warm up with one denoising step on zeros, before subscribing (see `Context::ports`).
         let warm = SamplerConfig { steps: 1, ..model.sampler };
         let _ = model.predict(&vec![0u8; h * 3 * sz * sz], &vec![0.0; k * d], 0, warm, || {});
+        let (inputs, mut outputs) = ctx.ports()?;
+        let condition_input = inputs
+            .subs
+            .iter()
+            .position(|s| TopicKind::of(s.topic()) == TopicKind::Condition)
+            .ok_or_else(|| ServiceError::Failed("the sampler needs `condition` as an input".into()))?;
         let queue = Queue {
             condition_input,
             condition_shape: [k, d],

@@ -128,6 +128,13 @@ pub fn run(ctx: &Context) -> Result<(), ServiceError> {
     if !reports.is_empty() {
         tracing::warn!(clips = reports.len(), "an earlier scorer of this run scored these; keeping them");
     }
+    // The weights load before subscribing (see `Context::ports`).
+    let perceptual = match &ctx.config.weights {
+        Some(dir) => Perceptual::load(dir).map_err(|e| ServiceError::Failed(format!("{e:#}")))?,
+        None => Perceptual::off(
+            "LPIPS and FVD not computed: the scorer has no `weights` directory (run `mmsim weights i3d lpips`, then set `weights = \"default\"` in its section)",
+        ),
+    };
     let (inputs, mut outputs) = ctx.ports()?;
     let index = |k: TopicKind| inputs.subs.iter().position(|s| TopicKind::of(s.topic()) == k);
     let mut scorer = Scorer {
@@ -144,12 +151,7 @@ pub fn run(ctx: &Context) -> Result<(), ServiceError> {
         journal,
         features,
         ended: false,
-        perceptual: match &ctx.config.weights {
-            Some(dir) => Perceptual::load(dir).map_err(|e| ServiceError::Failed(format!("{e:#}")))?,
-            None => Perceptual::off(
-                "LPIPS and FVD not computed: the scorer has no `weights` directory (run `mmsim weights i3d lpips`, then set `weights = \"default\"` in its section)",
-            ),
-        },
+        perceptual,
     };
     ctx.mark_ready()?;
     outputs.handshake()?;
