@@ -11,7 +11,7 @@ use crate::util::Scratch;
 fn world() -> &'static (Scratch, PathBuf) {
     static WORLD: OnceLock<(Scratch, PathBuf)> = OnceLock::new();
     WORLD.get_or_init(|| {
-        let s = Scratch::new();
+        let s = Scratch::shared();
         let out = s.path("world");
         let st = s
             .cmd(&[

@@ -22,7 +22,7 @@ struct Fixture {
 fn fixture() -> &'static Fixture {
     static F: OnceLock<Fixture> = OnceLock::new();
     F.get_or_init(|| {
-        let s = Scratch::new();
+        let s = Scratch::shared();
         let run = |args: &[&str]| {
             let out = s.cmd(args).output().unwrap();
             assert!(out.status.success(), "mmsim {args:?} failed:\n{}", String::from_utf8_lossy(&out.stderr));

@@ -3,6 +3,7 @@
 use std::fs;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::{Mutex, Once};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
@@ -40,6 +41,32 @@ impl Drop for Scratch {
 impl Scratch {
     pub fn new() -> Self {
         Self { dir: tempfile::tempdir().expect("temp dir") }
+    }
+
+    /// A scratch directory for a fixture held in a `static`, which is never dropped: it is
+    /// removed when the test process exits instead (each run left its 75-130 MB fixtures in
+    /// the temp folder before).
+    pub fn shared() -> Self {
+        static DIRS: Mutex<Vec<PathBuf>> = Mutex::new(Vec::new());
+        static ONCE: Once = Once::new();
+        extern "C" fn remove_dirs() {
+            if std::env::var_os("MMSIM_TEST_KEEP").is_some() {
+                return;
+            }
+            if let Ok(dirs) = DIRS.lock() {
+                for d in dirs.iter() {
+                    let _ = fs::remove_dir_all(d);
+                }
+            }
+        }
+        // SAFETY: `remove_dirs` is an `extern "C"` function that neither unwinds nor returns
+        // anything; libc calls it once, at `exit`.
+        ONCE.call_once(|| unsafe {
+            libc::atexit(remove_dirs);
+        });
+        let s = Self::new();
+        DIRS.lock().unwrap().push(s.dir.path().to_path_buf());
+        s
     }
 
     pub fn path(&self, rel: &str) -> PathBuf {
