@@ -98,9 +98,7 @@ impl OnBackend for Job<'_> {
             }
         }
         service.context_input = inputs
-            .subs
-            .iter()
-            .position(|s| TopicKind::of(s.topic()) == TopicKind::VideoContext)
+            .index_of_kind(TopicKind::VideoContext)
             .ok_or_else(|| ServiceError::Failed("fusion needs `video/context` as an input".into()))?;
         ctx.mark_ready()?;
         outputs.handshake()?;

@@ -21,6 +21,7 @@ use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
 use shared_types::pipeline::{Pipeline, ServiceConfig};
+use shared_types::topic::TopicKind;
 use shared_types::{TensorHeader, topic};
 
 use crate::plan::TopicPlan;
@@ -205,6 +206,11 @@ impl Inputs {
     /// Index of the input subscribed to `topic`.
     pub fn index_of(&self, topic: &str) -> Option<usize> {
         self.subs.iter().position(|s| s.topic() == topic)
+    }
+
+    /// Index of the first input whose topic is of kind `kind`.
+    pub fn index_of_kind(&self, kind: TopicKind) -> Option<usize> {
+        self.subs.iter().position(|s| TopicKind::of(s.topic()) == kind)
     }
 
     /// Records a received sample in the statistics.

@@ -110,9 +110,7 @@ impl OnBackend for Job<'_> {
         let _ = model.predict(&vec![0u8; h * 3 * sz * sz], &vec![0.0; k * d], 0, warm, || {});
         let (inputs, mut outputs) = ctx.ports()?;
         let condition_input = inputs
-            .subs
-            .iter()
-            .position(|s| TopicKind::of(s.topic()) == TopicKind::Condition)
+            .index_of_kind(TopicKind::Condition)
             .ok_or_else(|| ServiceError::Failed("the sampler needs `condition` as an input".into()))?;
         let queue = Queue {
             condition_input,

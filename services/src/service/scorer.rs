@@ -136,12 +136,13 @@ pub fn run(ctx: &Context) -> Result<(), ServiceError> {
         ),
     };
     let (inputs, mut outputs) = ctx.ports()?;
-    let index = |k: TopicKind| inputs.subs.iter().position(|s| TopicKind::of(s.topic()) == k);
     let mut scorer = Scorer {
         ctx,
-        predicted_input: index(TopicKind::VideoPredicted)
+        predicted_input: inputs
+            .index_of_kind(TopicKind::VideoPredicted)
             .ok_or_else(|| ServiceError::Failed("the scorer needs `video/predicted`".into()))?,
-        truth_input: index(TopicKind::VideoTruth)
+        truth_input: inputs
+            .index_of_kind(TopicKind::VideoTruth)
             .ok_or_else(|| ServiceError::Failed("the scorer needs `video/truth`".into()))?,
         predicted: BTreeMap::new(),
         truth: BTreeMap::new(),
