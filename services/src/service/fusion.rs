@@ -20,6 +20,7 @@ use shared_types::topic::TopicKind;
 use shared_types::{DType, ModalityMask, Stage, TensorHeader};
 
 use super::encoder::{checkpoint_dir, device_of};
+use super::waiting::Waiting;
 use super::{Context, Flow, Handler, Inputs, Outputs, ServiceError, expect_shape, serve};
 use crate::backend::{OnBackend, dispatch};
 use crate::batches::pixels_to_unit;
@@ -36,7 +37,6 @@ struct Job<'c> {
 struct Pending {
     context: Option<(Vec<u8>, TensorHeader)>,
     features: Vec<Option<(Vec<f32>, TensorHeader)>>,
-    first_seen: Instant,
 }
 
 struct FusionService<B: Backend> {
@@ -47,7 +47,9 @@ struct FusionService<B: Backend> {
     /// Input index → model modality index, for feature topics.
     feature_inputs: BTreeMap<usize, usize>,
     context_input: usize,
-    pending: BTreeMap<u64, Pending>,
+    /// The clips heard of and not yet fused, since when (a clip without context frames waits
+    /// until later clips overtake it: its context was skipped).
+    pending: Waiting<Pending>,
     fused: BTreeSet<u64>,
     deadline: Duration,
     ended: bool,
@@ -74,7 +76,7 @@ impl OnBackend for Job<'_> {
             device,
             feature_inputs: BTreeMap::new(),
             context_input: 0, // set once subscribed, below
-            pending: BTreeMap::new(),
+            pending: Waiting::new("features", ctx.patience()),
             fused: BTreeSet::new(),
             ended: false,
         };
@@ -139,11 +141,7 @@ impl<B: Backend> FusionService<B> {
             return None;
         }
         let m = self.cfg.modalities.len();
-        Some(self.pending.entry(clip).or_insert_with(|| Pending {
-            context: None,
-            features: vec![None; m],
-            first_seen: Instant::now(),
-        }))
+        Some(self.pending.get_or_insert_with(clip, || Pending { context: None, features: vec![None; m] }))
     }
 
     /// Takes in everything queued on every input, then fuses every clip that is complete, or
@@ -164,7 +162,7 @@ impl<B: Backend> FusionService<B> {
         let ready: Vec<u64> = self
             .pending
             .iter()
-            .filter(|(_, p)| {
+            .filter(|(_, p, first_seen)| {
                 let Some((_, ctx_header)) = &p.context else { return false };
                 let in_clip = ctx_header.mask();
                 let complete = self
@@ -173,12 +171,12 @@ impl<B: Backend> FusionService<B> {
                     .iter()
                     .enumerate()
                     .all(|(k, m)| p.features[k].is_some() || !in_clip.contains(*m) || !alive[k]);
-                complete || force || now.duration_since(p.first_seen) >= self.deadline
+                complete || force || now.duration_since(*first_seen) >= self.deadline
             })
-            .map(|(&c, _)| c)
+            .map(|(c, _, _)| c)
             .collect();
         for clip in ready {
-            let p = self.pending.remove(&clip).expect("listed");
+            let p = self.pending.remove(clip).expect("listed");
             let started = now_ns();
             let (context, ctx_header) = p.context.expect("filtered");
             let features: Vec<Option<Vec<f32>>> =
@@ -207,6 +205,7 @@ impl<B: Backend> FusionService<B> {
                 tracing::info!(clip, fused = %mask, "fused without every modality");
             }
             self.fused.insert(clip);
+            self.pending.completed(clip);
             if self.fused.len() > 100_000 {
                 let first = *self.fused.iter().next().expect("non-empty");
                 self.fused.remove(&first);
@@ -279,7 +278,7 @@ impl<B: Backend> FusionService<B> {
     /// passes the end on. (Clips without context can never be fused.)
     fn advance(&mut self, inputs: &Inputs, outputs: &mut Outputs) -> Result<Flow, ServiceError> {
         self.flush(inputs, outputs, false)?;
-        if self.ended && self.pending.values().all(|p| p.context.is_none()) {
+        if self.ended && self.pending.iter().all(|(_, p, _)| p.context.is_none()) {
             self.send_end(outputs)?;
             return Ok(Flow::Stop);
         }
@@ -299,9 +298,9 @@ impl<B: Backend> Handler for FusionService<B> {
     fn next_timeout(&self) -> Option<Duration> {
         let now = Instant::now();
         self.pending
-            .values()
-            .filter(|p| p.context.is_some())
-            .map(|p| (p.first_seen + self.deadline).saturating_duration_since(now))
+            .iter()
+            .filter(|(_, p, _)| p.context.is_some())
+            .map(|(_, _, first_seen)| (first_seen + self.deadline).saturating_duration_since(now))
             .min()
             // Re-check liveness now and then: an encoder may die while a clip waits for it.
             .map(|d| d.min(Duration::from_millis(50)))

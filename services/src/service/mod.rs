@@ -11,6 +11,7 @@ pub mod pattern;
 pub mod recorder;
 pub mod sampler;
 pub mod scorer;
+pub mod waiting;
 
 use std::cell::RefCell;
 use std::collections::VecDeque;
@@ -125,6 +126,12 @@ impl Context {
 
     pub fn stall_timeout(&self) -> Duration {
         Duration::from_millis(self.pipeline.run.stall_timeout_ms)
+    }
+
+    /// The longest upstream may hold back one part of a clip while another is through: fusion's
+    /// deadline, then a publisher's wait on a full buffer ([`waiting::Waiting`]).
+    pub fn patience(&self) -> Duration {
+        Duration::from_millis(self.pipeline.run.deadline_ms) + self.stall_timeout()
     }
 
     /// Opens the declared inputs (as planned consumer) and outputs, and the control port.

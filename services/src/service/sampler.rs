@@ -3,7 +3,6 @@
 //! The noise of clip `c` is seeded by `[run].seed` and `c`, so a replay of the same inputs
 //! reproduces the same frames bit for bit.
 
-use std::collections::BTreeMap;
 use std::time::Duration;
 
 use burn::prelude::*;
@@ -16,6 +15,7 @@ use shared_types::topic::TopicKind;
 use shared_types::{DType, Stage, TensorHeader};
 
 use super::encoder::{checkpoint_dir, device_of};
+use super::waiting::Waiting;
 use super::{Context, Flow, Handler, Inputs, Outputs, ServiceError, expect_shape, serve};
 use crate::backend::{OnBackend, dispatch};
 use crate::batches::{pixels_to_unit, unit_to_pixels};
@@ -68,8 +68,8 @@ struct Queue {
     condition_shape: [usize; 2],
     /// `[history, 3, size, size]` of a context.
     context_shape: [usize; 4],
-    contexts: BTreeMap<u64, Received<u8>>,
-    conditions: BTreeMap<u64, Received<f32>>,
+    contexts: Waiting<Received<u8>>,
+    conditions: Waiting<Received<f32>>,
     ended: bool,
 }
 
@@ -116,8 +116,8 @@ impl OnBackend for Job<'_> {
             condition_input,
             condition_shape: [k, d],
             context_shape: [h, 3, sz, sz],
-            contexts: BTreeMap::new(),
-            conditions: BTreeMap::new(),
+            contexts: Waiting::new("context frames", ctx.patience()),
+            conditions: Waiting::new("a condition", ctx.patience()),
             ended: false,
         };
         let mut s = Sampler { model, queue, output_ended: false };
@@ -206,7 +206,7 @@ impl Queue {
 
     /// The clips that have both their condition and their context.
     fn ready_clips(&self) -> impl Iterator<Item = u64> + '_ {
-        self.conditions.keys().filter(|c| self.contexts.contains_key(c)).copied()
+        self.conditions.clips().filter(|&c| self.contexts.contains(c))
     }
 
     fn ready(&self) -> usize {
@@ -216,7 +216,10 @@ impl Queue {
     /// The first ready clip, taken off the queue.
     fn take_ready(&mut self) -> Option<(u64, Received<f32>, Received<u8>)> {
         let clip = self.ready_clips().next()?;
-        Some((clip, self.conditions.remove(&clip)?, self.contexts.remove(&clip)?))
+        let ready = (clip, self.conditions.remove(clip)?, self.contexts.remove(clip)?);
+        self.conditions.completed(clip);
+        self.contexts.completed(clip);
+        Some(ready)
     }
 }
 
@@ -257,9 +260,20 @@ impl<B: Backend> Sampler<B> {
     }
 
     /// Once the conditions have ended and each has been sampled, ends the output too (once).
+    ///
+    /// It is called after the queue has read every input to the end or to its cap: once the
+    /// conditions have ended, every clip's context frames, published before its condition, are
+    /// in, and a condition still without them had them skipped on the way here.
     fn end_when_done(&mut self, outputs: &mut Outputs) -> Result<Flow, ServiceError> {
-        if !(self.queue.ended && self.queue.conditions.is_empty()) {
+        if !(self.queue.ended && self.queue.ready() == 0) {
             return Ok(Flow::Continue);
+        }
+        if !self.queue.conditions.is_empty() {
+            let clips: Vec<u64> = self.queue.conditions.clips().collect();
+            tracing::warn!(
+                ?clips,
+                "conditions whose context frames never came (skipped upstream) are not sampled"
+            );
         }
         if !self.output_ended {
             outputs.pubs[0].publish_end()?;

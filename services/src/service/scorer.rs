@@ -15,6 +15,7 @@ use serde::{Deserialize, Serialize};
 use shared_types::topic::TopicKind;
 use shared_types::{DType, Stage, TensorHeader};
 
+use super::waiting::Waiting;
 use super::{Context, Flow, Handler, Inputs, Outputs, ServiceError, serve};
 use crate::perceptual::{ClipFeatures, Perceptual};
 use crate::run_dir::Journal;
@@ -144,9 +145,10 @@ pub fn run(ctx: &Context) -> Result<(), ServiceError> {
         truth_input: inputs
             .index_of_kind(TopicKind::VideoTruth)
             .ok_or_else(|| ServiceError::Failed("the scorer needs `video/truth`".into()))?,
-        predicted: BTreeMap::new(),
-        truth: BTreeMap::new(),
-        context: BTreeMap::new(),
+        predicted: Waiting::new("a prediction", ctx.patience()),
+        truth: Waiting::new("true frames", ctx.patience()),
+        context: Waiting::new("context frames", ctx.patience()),
+        unmatched: BTreeSet::new(),
         scored: reports.iter().map(|r| r.scores.clip_id).collect(),
         strips: reports.len().min(crate::report::MAX_STRIPS),
         journal,
@@ -164,9 +166,11 @@ struct Scorer<'c> {
     ctx: &'c Context,
     predicted_input: usize,
     truth_input: usize,
-    predicted: BTreeMap<u64, (Vec<u8>, TensorHeader)>,
-    truth: BTreeMap<u64, Vec<u8>>,
-    context: BTreeMap<u64, Vec<u8>>,
+    predicted: Waiting<(Vec<u8>, TensorHeader)>,
+    truth: Waiting<Vec<u8>>,
+    context: Waiting<Vec<u8>>,
+    /// Predictions dropped without their true frames, which were skipped upstream.
+    unmatched: BTreeSet<u64>,
     /// The clips this run has scored (in the journal).
     scored: BTreeSet<u64>,
     journal: Journal,
@@ -201,18 +205,21 @@ impl Scorer<'_> {
 
     /// The first clip that has its prediction and its true frames.
     fn next_ready(&self) -> Option<u64> {
-        self.predicted.keys().find(|c| self.truth.contains_key(c)).copied()
+        self.predicted.clips().find(|&c| self.truth.contains(c))
     }
 
     /// Scores the next clip that has its prediction and its true frames, if one has.
     fn score_next(&mut self, outputs: &mut Outputs) -> Result<(), ServiceError> {
         let Some(clip) = self.next_ready() else { return Ok(()) };
-        let (pred, h) = self.predicted.remove(&clip).expect("listed");
-        let truth = self.truth.remove(&clip).expect("listed");
+        let (pred, h) = self.predicted.remove(clip).expect("listed");
+        let truth = self.truth.remove(clip).expect("listed");
+        let context = self.context.remove(clip);
+        self.unmatched.extend(self.predicted.completed(clip));
+        self.truth.completed(clip);
+        self.context.completed(clip);
         if self.scored.contains(&clip) {
             // Streamed again by an ingest restarted before it could note the clip done.
             tracing::warn!(clip, "already scored; the repeat is not scored again");
-            self.context.remove(&clip);
             return Ok(());
         }
         let started = now_ns();
@@ -224,7 +231,6 @@ impl Scorer<'_> {
                 truth.len()
             )));
         }
-        let context = self.context.remove(&clip);
         let pixels = ClipPixels {
             context: context.as_deref(),
             predicted: &pred,
@@ -296,8 +302,10 @@ impl Scorer<'_> {
                 reports.len() - features.len()
             ));
         }
+        let without_truth: BTreeSet<u64> =
+            self.predicted.clips().chain(self.unmatched.iter().copied()).collect();
         let ids: Vec<String> =
-            self.predicted.keys().filter(|c| !self.scored.contains(c)).map(u64::to_string).collect();
+            without_truth.iter().filter(|c| !self.scored.contains(c)).map(u64::to_string).collect();
         if !ids.is_empty() {
             summary.notes.push(format!(
                 "{} predicted clip(s) had no true frames by the end of the stream and are not scored: {}",
@@ -339,7 +347,9 @@ impl Scorer<'_> {
             .collect();
         Ok(streamed
             .into_iter()
-            .filter(|c| !self.scored.contains(c) && !self.predicted.contains_key(c))
+            .filter(|&c| {
+                !self.scored.contains(&c) && !self.predicted.contains(c) && !self.unmatched.contains(&c)
+            })
             .collect())
     }
 }
