@@ -157,7 +157,6 @@ pub fn run(ctx: &Context) -> Result<(), ServiceError> {
         perceptual,
     };
     ctx.mark_ready()?;
-    outputs.handshake()?;
     serve(&inputs, &mut outputs, &mut scorer)?;
     scorer.finish(&mut outputs)
 }
