@@ -7,7 +7,8 @@ use anyhow::{Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::cli::{InspectArgs, PrepareArgs, SplitBy, SynthArgs};
-use crate::data::{self, clips::SplitRule, prepare::Source};
+use crate::data::clips::{self, SplitRule};
+use crate::data::{self, prepare::Source};
 
 pub fn bar(len: u64, what: &str) -> ProgressBar {
     let pb = ProgressBar::new(len);
@@ -100,10 +101,9 @@ fn split_rule(args: &PrepareArgs) -> Result<SplitRule> {
         bail!("`{flag}` applies to `--split-by {other}` only, and this run splits by {this}");
     }
     Ok(match args.split_by {
-        // SplitRule's default: subject 5 tests, subject 4 validates.
         SplitBy::Subject => SplitRule::Subject {
-            test_subjects: args.test_subjects.clone().unwrap_or_else(|| vec![5]),
-            val_subjects: args.val_subjects.clone().unwrap_or_else(|| vec![4]),
+            test_subjects: args.test_subjects.clone().unwrap_or_else(|| vec![clips::TEST_SUBJECT]),
+            val_subjects: args.val_subjects.clone().unwrap_or_else(|| vec![clips::VAL_SUBJECT]),
         },
         SplitBy::Time => {
             let (val, test) = (args.val_share.unwrap_or(0.15), args.test_share.unwrap_or(0.15));

@@ -57,10 +57,14 @@ pub enum SplitRule {
     Time { val: f64, test: f64 },
 }
 
+/// The paper's test subject.
+pub const TEST_SUBJECT: u32 = 5;
+/// The subject that validates.
+pub const VAL_SUBJECT: u32 = 4;
+
 impl Default for SplitRule {
-    /// Subject 5 is the paper's test subject; subject 4 validates.
     fn default() -> Self {
-        Self::Subject { test_subjects: vec![5], val_subjects: vec![4] }
+        Self::Subject { test_subjects: vec![TEST_SUBJECT], val_subjects: vec![VAL_SUBJECT] }
     }
 }
 
