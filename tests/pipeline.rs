@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use nix::sys::signal::Signal;
 use serde_json::Value;
 
-use crate::util::{Scratch, pid_of, service, signal, wait_child};
+use crate::util::{Scratch, cpu_to_itself, pid_of, service, signal, wait_child};
 
 /// A tiny world, its clip dataset and a briefly trained tiny checkpoint, made once.
 struct Fixture {
@@ -250,6 +250,7 @@ fn scored_ids(scores: &Value) -> Vec<u64> {
 #[test]
 fn a_backlog_at_the_sampler_loses_no_clip() {
     let f = fixture();
+    let _cpu = cpu_to_itself();
     let s = Scratch::new();
     // Forty denoising steps take the tiny sampler about 0.7 s a clip: four clips waiting outlast
     // the stall timeout, and one clip (what a publisher waits for at most) is a third of it, so
@@ -1020,6 +1021,7 @@ fn a_robustness_pass_whose_sampler_fails_for_good_ends_the_study_with_its_name()
 #[test]
 fn a_briefly_trained_model_beats_its_no_action_baseline_on_the_held_out_subject() {
     let f = fixture();
+    let _cpu = cpu_to_itself();
     let s = Scratch::new();
     let frames = &f.frames;
     let cfg = s.write(

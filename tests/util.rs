@@ -3,7 +3,7 @@
 use std::fs;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
-use std::sync::{Mutex, Once};
+use std::sync::{Mutex, MutexGuard, Once};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
@@ -15,6 +15,16 @@ pub fn no_hdf5_locks() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     // SAFETY: set once, before this process's tests open HDF5 files or spawn children.
     ONCE.call_once(|| unsafe { std::env::set_var("HDF5_USE_FILE_LOCKING", "FALSE") });
+}
+
+/// Held by the test that loads both cores for minutes (the held-out training) and by the one
+/// whose assertion needs the pipeline at its usual speed (a clip's time against a stall
+/// timeout): beside the training, that test's sampler once took over 3.5 times its 0.7 s a clip
+/// and lost 2 of 16 clips to the stall timeout (2026-12-21).
+pub fn cpu_to_itself() -> MutexGuard<'static, ()> {
+    static LOCK: Mutex<()> = Mutex::new(());
+    // A test that failed holding it has let go of the CPU all the same.
+    LOCK.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 /// The `mmsim` binary under test.
