@@ -103,6 +103,7 @@ impl OnBackend for Job<'_> {
             .index_of_kind(TopicKind::VideoContext)
             .ok_or_else(|| ServiceError::Failed("fusion needs `video/context` as an input".into()))?;
         ctx.mark_ready()?;
+        outputs.handshake()?;
         serve(&inputs, &mut outputs, &mut service)
     }
 }

@@ -134,17 +134,28 @@ impl Context {
         Duration::from_millis(self.pipeline.run.deadline_ms) + self.stall_timeout()
     }
 
-    /// Opens the declared outputs and waits, up to [`HANDSHAKE_TIMEOUT`], for their planned
-    /// consumers to attach; then subscribes the declared inputs (as planned consumer) and opens
-    /// the control port.
+    /// Opens the declared inputs (as planned consumer) and outputs, and the control port.
     ///
-    /// A service calls it once its slow setup (weights, warm-up) is done. Once subscribed it
-    /// must read, since a publisher that finds its buffer full for `stall_timeout_ms` skips it:
-    /// so it subscribes only when nothing is left to wait for, its consumers included.
-    /// (Subscribed before its warm-up, a sampler on a loaded machine lost 3 of 16 clips.) The
-    /// pipeline attaches from its sinks up, each service once those it feeds have.
+    /// A service calls it once its slow setup (weights, warm-up) is done: once subscribed it
+    /// must read, since a publisher that finds its buffer full for `stall_timeout_ms` skips it.
+    /// (Subscribed first, a sampler warming up on a loaded machine lost 3 of 16 clips so.) Its
+    /// publishers wait up to [`HANDSHAKE_TIMEOUT`] for it to subscribe.
     pub fn ports(&self) -> Result<(Inputs, Outputs), ServiceError> {
-        // First, so that a stop sent while it waits for its consumers is kept for `serve`.
+        let mut subs = Vec::new();
+        for t in &self.config.inputs {
+            if t == topic::WILDCARD {
+                for spec in self.plan.topics.values() {
+                    subs.push(AnySubscriber::open(&self.node, spec, spec.slot_of(&self.config.name))?);
+                }
+            } else {
+                let spec = self.spec(t)?;
+                subs.push(AnySubscriber::open(&self.node, spec, spec.slot_of(&self.config.name))?);
+            }
+        }
+        let mut pubs = Vec::new();
+        for t in &self.config.outputs {
+            pubs.push(AnyPublisher::open(&self.node, self.spec(t)?, self.stall_timeout())?);
+        }
         let control = self
             .node
             .service_builder(
@@ -158,31 +169,6 @@ impl Context {
             .listener_builder()
             .create()
             .map_err(|e| ServiceError::Iceoryx(format!("control listener: {e:?}")))?;
-        let mut pubs = Vec::new();
-        for t in &self.config.outputs {
-            pubs.push(AnyPublisher::open(&self.node, self.spec(t)?, self.stall_timeout())?);
-        }
-        for p in &pubs {
-            let missing = p.wait_for_consumers(HANDSHAKE_TIMEOUT)?;
-            if !missing.is_empty() {
-                tracing::warn!(
-                    topic = p.topic(),
-                    ?missing,
-                    "planned consumers did not attach in time; sending anyway"
-                );
-            }
-        }
-        let mut subs = Vec::new();
-        for t in &self.config.inputs {
-            if t == topic::WILDCARD {
-                for spec in self.plan.topics.values() {
-                    subs.push(AnySubscriber::open(&self.node, spec, spec.slot_of(&self.config.name))?);
-                }
-            } else {
-                let spec = self.spec(t)?;
-                subs.push(AnySubscriber::open(&self.node, spec, spec.slot_of(&self.config.name))?);
-            }
-        }
         let stats = TensorPublisher::<u8>::open(&self.node, self.spec(topic::STATS)?, self.stall_timeout())?;
         let inputs = Inputs { subs, control, stats: RefCell::new(Vec::new()) };
         let outputs = Outputs {
@@ -330,6 +316,21 @@ pub struct Outputs {
 impl Outputs {
     pub fn index_of(&self, topic: &str) -> Option<usize> {
         self.pubs.iter().position(|p| p.topic() == topic)
+    }
+
+    /// Waits (bounded) until the planned consumers of every output have attached.
+    pub fn handshake(&self) -> Result<(), ServiceError> {
+        for p in &self.pubs {
+            let missing = p.wait_for_consumers(HANDSHAKE_TIMEOUT)?;
+            if !missing.is_empty() {
+                tracing::warn!(
+                    topic = p.topic(),
+                    ?missing,
+                    "planned consumers did not attach in time; sending anyway"
+                );
+            }
+        }
+        Ok(())
     }
 
     /// Counts a message sent on output `i` for the statistics.

@@ -122,6 +122,7 @@ impl OnBackend for Job<'_> {
         };
         let mut s = Sampler { model, queue, output_ended: false };
         ctx.mark_ready()?;
+        outputs.handshake()?;
         serve(&inputs, &mut outputs, &mut s)
     }
 }

@@ -157,6 +157,7 @@ pub fn run(ctx: &Context) -> Result<(), ServiceError> {
         perceptual,
     };
     ctx.mark_ready()?;
+    outputs.handshake()?;
     serve(&inputs, &mut outputs, &mut scorer)?;
     scorer.finish(&mut outputs)
 }
