@@ -16,7 +16,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use iceoryx2::node::Node;
-use iceoryx2::port::listener::Listener;
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::port_name::PortName;
 use iceoryx2::port::publisher::Publisher;
@@ -310,17 +310,16 @@ impl<T: Element> TensorPublisher<T> {
             self.notifier
                 .notify_with_custom_event_id(EventId::new(EVENT_HELLO))
                 .map_err(|e| self.io(format!("{e:?}")))?;
-            self.listener
-                .timed_wait(
-                    |ev| {
-                        let id = ev.id.as_value();
-                        if id >= ACK_BASE && id - ACK_BASE < acked.len() {
-                            acked[id - ACK_BASE] = true;
-                        }
-                    },
-                    Duration::from_millis(20),
-                )
-                .map_err(|e| self.io(format!("{e:?}")))?;
+            let answered = self.listener.timed_wait(
+                |ev| {
+                    let id = ev.id.as_value();
+                    if id >= ACK_BASE && id - ACK_BASE < acked.len() {
+                        acked[id - ACK_BASE] = true;
+                    }
+                },
+                Duration::from_millis(20),
+            );
+            not_interrupted(answered).map_err(|e| self.io(format!("{e:?}")))?;
         }
         Ok(acked.iter().enumerate().filter(|(_, a)| !**a).map(|(i, _)| i).collect())
     }
@@ -562,13 +561,21 @@ impl<T: Element> TensorSubscriber<T> {
                 return Ok(None);
             }
             let mut hello = false;
-            self.listener
-                .timed_wait(|ev| hello |= ev.id.as_value() == EVENT_HELLO, left)
+            not_interrupted(self.listener.timed_wait(|ev| hello |= ev.id.as_value() == EVENT_HELLO, left))
                 .map_err(|e| self.io(format!("{e:?}")))?;
             if hello {
                 self.acknowledge()?;
             }
         }
+    }
+}
+
+/// A wait cut short by a signal (a SIGTERM the service handles later, a SIGSTOP and SIGCONT)
+/// woke up early, with nothing to report: the caller's loop waits again.
+fn not_interrupted(r: Result<u64, ListenerWaitError>) -> Result<u64, ListenerWaitError> {
+    match r {
+        Err(ListenerWaitError::InterruptSignal) => Ok(0),
+        r => r,
     }
 }
 
