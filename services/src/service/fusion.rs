@@ -37,6 +37,7 @@ struct Job<'c> {
 struct Pending {
     context: Option<(Vec<u8>, TensorHeader)>,
     features: Vec<Option<(Vec<f32>, TensorHeader)>>,
+    first_seen: Instant,
 }
 
 struct FusionService<B: Backend> {
@@ -47,8 +48,8 @@ struct FusionService<B: Backend> {
     /// Input index → model modality index, for feature topics.
     feature_inputs: BTreeMap<usize, usize>,
     context_input: usize,
-    /// The clips heard of and not yet fused, since when (a clip without context frames waits
-    /// until later clips overtake it: its context was skipped).
+    /// The clips heard of and not yet fused. One without context frames, which were skipped on
+    /// the way here, is dropped once later clips overtake it.
     pending: Waiting<Pending>,
     fused: BTreeSet<u64>,
     deadline: Duration,
@@ -76,7 +77,7 @@ impl OnBackend for Job<'_> {
             device,
             feature_inputs: BTreeMap::new(),
             context_input: 0, // set once subscribed, below
-            pending: Waiting::new("features", ctx.patience()),
+            pending: Waiting::new("features"),
             fused: BTreeSet::new(),
             ended: false,
         };
@@ -141,7 +142,11 @@ impl<B: Backend> FusionService<B> {
             return None;
         }
         let m = self.cfg.modalities.len();
-        Some(self.pending.get_or_insert_with(clip, || Pending { context: None, features: vec![None; m] }))
+        Some(self.pending.get_or_insert_with(clip, || Pending {
+            context: None,
+            features: vec![None; m],
+            first_seen: Instant::now(),
+        }))
     }
 
     /// Takes in everything queued on every input, then fuses every clip that is complete, or
@@ -162,7 +167,7 @@ impl<B: Backend> FusionService<B> {
         let ready: Vec<u64> = self
             .pending
             .iter()
-            .filter(|(_, p, first_seen)| {
+            .filter(|(_, p)| {
                 let Some((_, ctx_header)) = &p.context else { return false };
                 let in_clip = ctx_header.mask();
                 let complete = self
@@ -171,9 +176,9 @@ impl<B: Backend> FusionService<B> {
                     .iter()
                     .enumerate()
                     .all(|(k, m)| p.features[k].is_some() || !in_clip.contains(*m) || !alive[k]);
-                complete || force || now.duration_since(*first_seen) >= self.deadline
+                complete || force || now.duration_since(p.first_seen) >= self.deadline
             })
-            .map(|(c, _, _)| c)
+            .map(|(c, _)| c)
             .collect();
         for clip in ready {
             let p = self.pending.remove(clip).expect("listed");
@@ -278,7 +283,7 @@ impl<B: Backend> FusionService<B> {
     /// passes the end on. (Clips without context can never be fused.)
     fn advance(&mut self, inputs: &Inputs, outputs: &mut Outputs) -> Result<Flow, ServiceError> {
         self.flush(inputs, outputs, false)?;
-        if self.ended && self.pending.iter().all(|(_, p, _)| p.context.is_none()) {
+        if self.ended && self.pending.iter().all(|(_, p)| p.context.is_none()) {
             self.send_end(outputs)?;
             return Ok(Flow::Stop);
         }
@@ -299,8 +304,8 @@ impl<B: Backend> Handler for FusionService<B> {
         let now = Instant::now();
         self.pending
             .iter()
-            .filter(|(_, p, _)| p.context.is_some())
-            .map(|(_, _, first_seen)| (first_seen + self.deadline).saturating_duration_since(now))
+            .filter(|(_, p)| p.context.is_some())
+            .map(|(_, p)| (p.first_seen + self.deadline).saturating_duration_since(now))
             .min()
             // Re-check liveness now and then: an encoder may die while a clip waits for it.
             .map(|d| d.min(Duration::from_millis(50)))

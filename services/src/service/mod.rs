@@ -128,12 +128,6 @@ impl Context {
         Duration::from_millis(self.pipeline.run.stall_timeout_ms)
     }
 
-    /// The longest upstream may hold back one part of a clip while another is through: fusion's
-    /// deadline, then a publisher's wait on a full buffer ([`waiting::Waiting`]).
-    pub fn patience(&self) -> Duration {
-        Duration::from_millis(self.pipeline.run.deadline_ms) + self.stall_timeout()
-    }
-
     /// Opens the declared inputs (as planned consumer) and outputs, and the control port.
     ///
     /// A service calls it once its slow setup (weights, warm-up) is done: once subscribed it

@@ -116,8 +116,8 @@ impl OnBackend for Job<'_> {
             condition_input,
             condition_shape: [k, d],
             context_shape: [h, 3, sz, sz],
-            contexts: Waiting::new("context frames", ctx.patience()),
-            conditions: Waiting::new("a condition", ctx.patience()),
+            contexts: Waiting::new("context frames"),
+            conditions: Waiting::new("a condition"),
             ended: false,
         };
         let mut s = Sampler { model, queue, output_ended: false };
@@ -154,10 +154,12 @@ impl<B: Backend> Model<B> {
 }
 
 impl Queue {
-    /// Takes what waits on every input, until `cap` clips are ready.
+    /// Takes what waits on every input, until `cap` clips are ready: the conditions first, so
+    /// that the context frames of every condition read, published before it, are read too.
     fn receive(&mut self, inputs: &Inputs, cap: usize) -> Result<(), ServiceError> {
-        for (i, input) in inputs.subs.iter().enumerate() {
-            match input {
+        let others = (0..inputs.subs.len()).filter(|&i| i != self.condition_input);
+        for i in std::iter::once(self.condition_input).chain(others) {
+            match &inputs.subs[i] {
                 AnySubscriber::F32(sub) if i == self.condition_input => {
                     while self.ready() < cap
                         && let Some(r) = sub.receive()?

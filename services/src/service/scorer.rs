@@ -145,9 +145,9 @@ pub fn run(ctx: &Context) -> Result<(), ServiceError> {
         truth_input: inputs
             .index_of_kind(TopicKind::VideoTruth)
             .ok_or_else(|| ServiceError::Failed("the scorer needs `video/truth`".into()))?,
-        predicted: Waiting::new("a prediction", ctx.patience()),
-        truth: Waiting::new("true frames", ctx.patience()),
-        context: Waiting::new("context frames", ctx.patience()),
+        predicted: Waiting::new("a prediction"),
+        truth: Waiting::new("true frames"),
+        context: Waiting::new("context frames"),
         unmatched: BTreeSet::new(),
         scored: reports.iter().map(|r| r.scores.clip_id).collect(),
         strips: reports.len().min(crate::report::MAX_STRIPS),
