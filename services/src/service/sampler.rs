@@ -12,14 +12,14 @@ use model::diffusion::{Noise, SamplerConfig, Schedule};
 use model::simulator::sample_clip;
 use model::video::unet::UNet3d;
 use shared_types::topic::TopicKind;
-use shared_types::{DType, Stage, TensorHeader};
+use shared_types::{DType, Element, Stage, TensorHeader};
 
 use super::encoder::{checkpoint_dir, device_of};
 use super::waiting::Waiting;
 use super::{Context, Flow, Handler, Inputs, Outputs, ServiceError, expect_shape, serve};
 use crate::backend::{OnBackend, dispatch};
 use crate::batches::{pixels_to_unit, unit_to_pixels};
-use crate::transport::{AnyPublisher, AnySubscriber, now_ns};
+use crate::transport::{AnyPublisher, AnySubscriber, Received as Sample, TensorSubscriber, now_ns};
 
 pub fn run(ctx: &Context) -> Result<(), ServiceError> {
     let spec = device_of(ctx)?;
@@ -60,8 +60,10 @@ struct Model<B: Backend> {
 /// The clips received and not yet sampled. The sampler reads its inputs after every denoising
 /// step, so what arrives while it samples waits here rather than in a full shared-memory
 /// buffer, which a publisher waits for only `stall_timeout_ms` before it skips the subscriber.
-/// It stops reading once [`MAX_READY`] clips are ready: then a publisher waits at most the one
-/// clip in progress, and a stop or a swap has at most that many clips to finish.
+/// It stops reading once [`MAX_READY`] clips are ready, but for one message of each input a
+/// clip taken: so a publisher waits at most about the one clip in progress, also while one
+/// input runs ahead of the other (its messages wait here unpaired, and a clip taken frees a
+/// slot of its buffer), and a stop or a swap has about that many clips to finish.
 struct Queue {
     condition_input: usize,
     /// `[tokens, width]` of a condition.
@@ -70,6 +72,8 @@ struct Queue {
     context_shape: [usize; 4],
     contexts: Waiting<Received<u8>>,
     conditions: Waiting<Received<f32>>,
+    /// Per input, whether it may be read once more past the cap (since the last clip taken).
+    credit: Vec<bool>,
     ended: bool,
 }
 
@@ -118,6 +122,7 @@ impl OnBackend for Job<'_> {
             context_shape: [h, 3, sz, sz],
             contexts: Waiting::new("context frames"),
             conditions: Waiting::new("a condition"),
+            credit: vec![false; inputs.subs.len()],
             ended: false,
         };
         let mut s = Sampler { model, queue, output_ended: false };
@@ -157,13 +162,11 @@ impl Queue {
     /// Takes what waits on every input, until `cap` clips are ready: the conditions first, so
     /// that the context frames of every condition read, published before it, are read too.
     fn receive(&mut self, inputs: &Inputs, cap: usize) -> Result<(), ServiceError> {
-        let others = (0..inputs.subs.len()).filter(|&i| i != self.condition_input);
-        for i in std::iter::once(self.condition_input).chain(others) {
+        let first = self.condition_input;
+        for i in std::iter::once(first).chain((0..inputs.subs.len()).filter(|&i| i != first)) {
             match &inputs.subs[i] {
                 AnySubscriber::F32(sub) if i == self.condition_input => {
-                    while self.ready() < cap
-                        && let Some(r) = sub.receive()?
-                    {
+                    while let Some(r) = self.next(i, cap, sub)? {
                         inputs.note(&r, sub.topic());
                         let h = *r.header();
                         if h.is_end_of_stream() {
@@ -180,9 +183,7 @@ impl Queue {
                     }
                 }
                 AnySubscriber::U8(sub) => {
-                    while self.ready() < cap
-                        && let Some(r) = sub.receive()?
-                    {
+                    while let Some(r) = self.next(i, cap, sub)? {
                         inputs.note(&r, sub.topic());
                         let h = *r.header();
                         if !h.is_end_of_stream() {
@@ -206,6 +207,25 @@ impl Queue {
         Ok(())
     }
 
+    /// The next message of input `i`, while fewer than `cap` clips are ready or the input has
+    /// its credit (then used up).
+    fn next<T: Element>(
+        &mut self,
+        i: usize,
+        cap: usize,
+        sub: &TensorSubscriber<T>,
+    ) -> Result<Option<Sample<T>>, ServiceError> {
+        let past_cap = self.ready() >= cap;
+        if past_cap && !self.credit[i] {
+            return Ok(None);
+        }
+        let r = sub.receive()?;
+        if past_cap && r.is_some() {
+            self.credit[i] = false;
+        }
+        Ok(r)
+    }
+
     /// The clips that have both their condition and their context.
     fn ready_clips(&self) -> impl Iterator<Item = u64> + '_ {
         self.conditions.clips().filter(|&c| self.contexts.contains(c))
@@ -219,6 +239,7 @@ impl Queue {
     fn take_ready(&mut self) -> Option<(u64, Received<f32>, Received<u8>)> {
         let clip = self.ready_clips().next()?;
         let ready = (clip, self.conditions.remove(clip)?, self.contexts.remove(clip)?);
+        self.credit.fill(true);
         self.conditions.completed(clip);
         self.contexts.completed(clip);
         Some(ready)
