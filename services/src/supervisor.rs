@@ -137,8 +137,8 @@ struct Instance {
     alive: Liveness,
     /// Set when the watchdog killed it, with why.
     hung: Option<String>,
-    /// Since when every service it reads from has ended, and whether it was then asked to end.
-    orphaned: Option<(Instant, bool)>,
+    /// Since when every service it reads from has ended, and when it was last asked to end.
+    orphaned: Option<(Instant, Option<Instant>)>,
 }
 
 impl Instance {
@@ -814,7 +814,9 @@ impl Supervisor {
     /// A service every one of whose upstream services has ended can receive nothing more. It
     /// ends by itself at their end-of-stream markers; one that missed its marker (skipped while
     /// it was frozen) would wait for good, so after `[run].stop_timeout_ms` it is sent the stop
-    /// event, on which it serves what is queued and ends.
+    /// event, on which it serves what is queued and ends. The event is sent again every
+    /// `stop_timeout_ms`: one sent while the service still warmed up, before its control
+    /// listener existed, reached no one.
     fn end_orphans(&mut self) {
         let grace = Duration::from_millis(self.pipeline.run.stop_timeout_ms);
         for i in 0..self.slots.len() {
@@ -823,11 +825,13 @@ impl Supervisor {
             }
             let slot = &mut self.slots[i];
             let inst = slot.current.as_mut().expect("checked");
-            let (since, asked) = *inst.orphaned.get_or_insert((Instant::now(), false));
-            if !asked && since.elapsed() >= grace {
-                tracing::info!(service = %slot.config.name, "every service it reads from has ended; asking it to finish");
+            let (since, asked) = *inst.orphaned.get_or_insert((Instant::now(), None));
+            if since.elapsed() >= grace && asked.is_none_or(|at| at.elapsed() >= grace) {
+                if asked.is_none() {
+                    tracing::info!(service = %slot.config.name, "every service it reads from has ended; asking it to finish");
+                }
                 notify_stop(inst);
-                inst.orphaned = Some((since, true));
+                inst.orphaned = Some((since, Some(Instant::now())));
             }
         }
     }
