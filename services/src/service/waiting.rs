@@ -75,6 +75,9 @@ impl<V> Waiting<V> {
             p.overtaken += 1;
         }
         let excess = self.parts.len().saturating_sub(MAX_WAITING);
+        if excess == 0 {
+            return Vec::new();
+        }
         let orphans: Vec<u64> = self
             .parts
             .iter()
