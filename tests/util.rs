@@ -18,9 +18,10 @@ pub fn no_hdf5_locks() {
 }
 
 /// Held by the test that loads both cores for minutes (the held-out training) and by the one
-/// whose assertion needs the pipeline at its usual speed (a clip's time against a stall
-/// timeout): beside the training, that test's sampler once took over 3.5 times its 0.7 s a clip
-/// and lost 2 of 16 clips to the stall timeout (2026-12-21).
+/// whose assertion needs the pipeline at its usual speed: the backlog test's clip time must stay
+/// between a quarter of its stall timeout and the whole of it, a window that the training's load
+/// can close. (Its first loss beside the training, 2 of 16 clips, was at least partly the
+/// sampler's cap, fixed in `c9b3f6f`, which lost clips with the test alone too.)
 pub fn cpu_to_itself() -> MutexGuard<'static, ()> {
     static LOCK: Mutex<()> = Mutex::new(());
     // A test that failed holding it has let go of the CPU all the same.
