@@ -7,30 +7,35 @@ cd "$(dirname "$0")/.."
 # cudarc picks its CUDA API version at build time; the GPU machine's driver speaks CUDA 13.
 export CUDARC_CUDA_VERSION="${CUDARC_CUDA_VERSION:-13000}"
 FEATURES="${FEATURES:-cuda,host-profile}"
-# Two of burn's crates with one patch each (scripts/patches/), for a build without autotune:
+# Three of burn's crates patched (scripts/patches/), for a build without autotune:
 # burn-cubecl-fusion takes the fused matrix products' kernel from MMSIM_FUSED_MATMUL, and
 # burn-cubecl the attention kernel from MMSIM_ATTENTION, instead of always burn's defaults, so
-# that the candidates autotune would time can be compared on the GPU (docs/GPU.md). The patched
-# sources go in through `--config`, which rewrites Cargo.lock's entries for them: the lock is restored.
+# that the candidates autotune would time can be compared on the GPU (docs/GPU.md). With
+# MMSIM_MATMUL=cublas, burn-cubecl runs the matrix products through cuBLAS, unfused, and
+# cubecl-cuda's streams are blocking so that cuBLAS's legacy stream orders with them.
+# The patched sources go in through `--config`, which rewrites Cargo.lock's entries for them:
+# the lock is restored.
 cargo fetch --locked --target x86_64-unknown-linux-gnu
 mkdir -p target/cuda && cp Cargo.lock target/cuda/Cargo.lock.orig
 trap 'cp target/cuda/Cargo.lock.orig Cargo.lock' EXIT
 PATCH=()
-patched() { # crate, patch file: the crate's own .crate source with the patch applied
-  local dir=target/cuda/patched/$1-0.21.0 sum
-  # Unpacked again only when the patch changed: fresh files would make cargo rebuild the crate
+patched() { # crate, version, patch files in order: the crate's own .crate source, patched
+  local crate=$1 dir=target/cuda/patched/$1-$2 sum p
+  shift 2
+  # Unpacked again only when a patch changed: fresh files would make cargo rebuild the crate
   # and everything above it (burn's backends, the model, the binary).
-  sum=$(sha256sum "scripts/patches/$2" | cut -d' ' -f1)
+  sum=$(cd scripts/patches && cat "$@" | sha256sum | cut -d' ' -f1)
   if [[ "$(cat "$dir.sha256" 2>/dev/null)" != "$sum" ]]; then
     rm -rf "$dir" && mkdir -p target/cuda/patched
-    tar -xzf "$(ls ~/.cargo/registry/cache/*/$1-0.21.0.crate | head -1)" -C target/cuda/patched
-    patch -s -d "$dir" -p1 < "scripts/patches/$2"
+    tar -xzf "$(ls ~/.cargo/registry/cache/*/$(basename "$dir").crate | head -1)" -C target/cuda/patched
+    for p in "$@"; do patch -s -d "$dir" -p1 < "scripts/patches/$p"; done
     echo "$sum" > "$dir.sha256"
   fi
-  PATCH+=(--config "patch.crates-io.$1.path='$dir'")
+  PATCH+=(--config "patch.crates-io.$crate.path='$dir'")
 }
-patched burn-cubecl-fusion burn-cubecl-fusion-matmul-selector.patch
-patched burn-cubecl burn-cubecl-attention-selector.patch
+patched burn-cubecl-fusion 0.21.0 burn-cubecl-fusion-matmul-selector.patch burn-cubecl-fusion-cublas-unfused.patch
+patched burn-cubecl 0.21.0 burn-cubecl-attention-selector.patch burn-cubecl-cublas-matmul.patch
+patched cubecl-cuda 0.10.0 cubecl-cuda-blocking-streams.patch
 cargo build --release -j2 "${PATCH[@]}" --features "$FEATURES" --target-dir target/cuda --bin mmsim
 if [[ "${1:-}" == "--tests" ]]; then
   # The model's tests, CUDA ones included, as a binary to run there. Selecting services too
