@@ -60,6 +60,7 @@ impl OnBackend for OpsBench {
         // The matrix products: a square one, the UNet's convolution products and their weight
         // gradients.
         if wanted(OpsGroup::Products) {
+            check_products::<B>(&device);
             let n = 4096;
             let a = Tensor::<B, 2>::random([n, n], Distribution::Normal(0.0, 1.0), &device);
             let b = Tensor::<B, 2>::random([n, n], Distribution::Normal(0.0, 1.0), &device);
@@ -269,5 +270,55 @@ fn attention_name(mode: AttentionMode) -> &'static str {
     match mode {
         AttentionMode::Module => "burn",
         AttentionMode::Naive => "naive",
+    }
+}
+
+/// Fails the bench when a matrix product differs from the same product summed element-wise, in
+/// any operand layout the model gives one (transposed, batched, broadcast, strided): a matmul
+/// kernel that is fast and wrong (a patched build's cuBLAS path, say) must not be timed.
+fn check_products<B: Backend>(device: &B::Device) {
+    let (bt, m, k, n) = (3, 64, 96, 80);
+    let rand = |d: [usize; 3]| Tensor::<B, 3>::random(d, Distribution::Normal(0.0, 1.0), device);
+    let cases = [
+        ("both row-major", rand([bt, m, k]), rand([bt, k, n])),
+        ("lhs transposed", rand([bt, k, m]).swap_dims(1, 2), rand([bt, k, n])),
+        ("rhs transposed", rand([bt, m, k]), rand([bt, n, k]).swap_dims(1, 2)),
+        ("both transposed", rand([bt, k, m]).swap_dims(1, 2), rand([bt, n, k]).swap_dims(1, 2)),
+        ("rhs broadcast", rand([bt, m, k]), rand([1, k, n])),
+        ("lhs broadcast", rand([1, m, k]), rand([bt, k, n])),
+        ("lhs rows strided", rand([m, bt, k]).swap_dims(0, 1), rand([bt, k, n])),
+        ("one vector", rand([bt, 1, k]), rand([bt, k, n])),
+    ];
+    for c in [Compute::F32, Compute::Bf16] {
+        // TF32 and bf16 operands round to 10 and 7 bits: relative to the largest reference entry.
+        let tolerance = match c {
+            Compute::F32 => 5e-3,
+            Compute::Bf16 => 3e-2,
+        };
+        for (what, a, b) in cases.iter().cloned() {
+            let (a, b) = (c.cast(a), c.cast(b));
+            let product = c.output(a.clone().matmul(b.clone()));
+            let (a, b) = (c.output(a), c.output(b));
+            let summed = (a.unsqueeze_dim::<4>(3) * b.unsqueeze_dim::<4>(1)).sum_dim(2).squeeze_dim::<3>(2);
+            let scale: f32 = summed.clone().abs().max().into_scalar().elem();
+            let gap: f32 = (product - summed).abs().max().into_scalar().elem();
+            tracing::info!(what, compute = ?c, relative_difference = gap / scale, "matmul against the element-wise sum");
+            assert!(
+                gap <= tolerance * scale,
+                "matmul, {what} ({c:?}): differs from the element-wise sum by {gap} (largest entry {scale}, allowed {tolerance} of it)"
+            );
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The element-wise sums agree with the CPU's products in every layout the check tries, so
+    /// that a check failing on the GPU blames the GPU's product, not the check.
+    #[test]
+    fn the_product_check_passes_on_the_cpu() {
+        check_products::<crate::backend::Cpu>(&Default::default());
     }
 }
