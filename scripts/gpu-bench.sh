@@ -9,6 +9,8 @@
 #        AUTOTUNE= (CubeCL's autotune level, for a cuda-autotune build), MMSIM_FUSED_MATMUL= the
 #        fused matrix products' kernel (see `products`), SELECTORS= those `products` compares,
 #        MMSIM_ATTENTION= the attention kernel (see `attention`), ATTENTIONS= those `attention` compares
+#        MMSIM_MATMUL=cublas the matrix products through cuBLAS, cublas:F those of F FLOPs or more
+#        (cubek, burn's, unset; `cublas` takes it as MATMUL=)
 #        (`pick` sets the two kernels to the fastest the steps before it measured)
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -44,6 +46,9 @@ TOML
 config > cubecl.toml
 P=$W/profile-dir; mkdir -p $P && config profile > $P/cubecl.toml
 export LD_LIBRARY_PATH="$G/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
+# cuBLAS, for MMSIM_MATMUL=cublas: the machine has no CUDA toolkit, but PyTorch's wheel carries one.
+CUBLAS=$(python3 -c 'import glob, site; print(next(iter(sorted(glob.glob(site.getsitepackages()[0] + "/nvidia/**/libcublas.so.*", recursive=True))), ""))')
+[[ -n "$CUBLAS" ]] && export LD_LIBRARY_PATH="$LD_LIBRARY_PATH:$(dirname "$CUBLAS")" && echo "cuBLAS: $CUBLAS"
 # services=info logs every measurement as it is made, so a crash keeps the earlier ones.
 export RUST_LOG="${RUST_LOG:-warn,services=info}" PYTHONUNBUFFERED=1
 B=$G/mmsim
@@ -85,6 +90,7 @@ for what in "$@"; do
     # Short variants for a call with little device time left.
     paper-quick) step burn-paper-quick 240 $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1,16 --clip-steps 20 --train-batch 0 --repeats 3 ;;
     paper-b1) step burn-paper-b1 ${LIMIT:-400} $B bench model --preset paper --device cuda --json --conv ${CONV:-gemm} --compute ${COMPUTE:-f32} --batch 1 --clip-steps 20 --train-batch 0 --repeats 3 ${EXTRA:-} ;;
+    paper-b16) step burn-paper-b16 ${LIMIT:-120} $B bench model --preset paper --device cuda --json --conv gemm --compute ${COMPUTE:-f32} --batch 16 --clip-steps 0 --train-batch 0 --repeats 5 ${EXTRA:-} ;;
     profile-b1) step burn-paper-profile ${LIMIT:-200} env -C $P $B bench model --preset paper --device cuda --json --conv gemm --compute ${COMPUTE:-f32} --batch 1 --clip-steps 0 --train-batch 0 --repeats 2 ${EXTRA:-} ;;
     profile-train) # per-kernel time of one training step, batch TB= (2) in micro-batches of MB= (TB); the profile
       # log holds the denoising step first (before 2026-12-20 the profiled step was the first to use
@@ -104,6 +110,11 @@ for what in "$@"; do
       for att in ${ATTENTIONS:-fallback unit blackbox_accelerated_2_planes_p_1-1 blackbox_accelerated_4_planes_p_1-1 blackbox_accelerated_8_planes_p_1-1}; do
         step $att-attention ${LIMIT:-60} env MMSIM_ATTENTION=$att $B bench ops --device cuda --json --repeats 10 --only attention
       done ;;
+    cublas-ops) # the matrix products (checked against element-wise sums first) with cuBLAS
+      step cublas-products ${LIMIT:-90} env MMSIM_MATMUL=cublas $B bench ops --device cuda --json --repeats 10 --only products ;;
+    cublas) # sampling, batch 1 and 16 and the 20-step clip, with cuBLAS's products (f32 operands):
+      # all of them, or with MATMUL=cublas:F those of at least F FLOPs
+      step burn-paper-${MATMUL:-cublas}-f32 ${LIMIT:-200} env MMSIM_MATMUL=${MATMUL:-cublas} $B bench model --preset paper --device cuda --json --conv gemm --compute f32 --batch 1,16 --clip-steps 20 --train-batch 0 --repeats 5 ${EXTRA:-} ;;
     pick) # the fastest attention and fused-matmul kernels of the `attention` and `products` steps
       # before it become MMSIM_ATTENTION and MMSIM_FUSED_MATMUL for the steps after it (an
       # attention farther from the naive one than its precision allows is not picked)
