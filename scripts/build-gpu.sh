@@ -33,9 +33,9 @@ patched() { # crate, version, patch files in order: the crate's own .crate sourc
   fi
   PATCH+=(--config "patch.crates-io.$crate.path='$dir'")
 }
-patched burn-cubecl-fusion 0.21.0 burn-cubecl-fusion-matmul-selector.patch burn-cubecl-fusion-cublas-unfused.patch
+patched burn-cubecl-fusion 0.21.0 burn-cubecl-fusion-matmul-selector.patch burn-cubecl-fusion-matmul-route.patch
 patched burn-cubecl 0.21.0 burn-cubecl-attention-selector.patch burn-cubecl-cublas-matmul.patch
-patched cubecl-cuda 0.10.0 cubecl-cuda-blocking-streams.patch
+patched cubecl-cuda 0.10.0 cubecl-cuda-streams-for-cublas.patch
 cargo build --release -j2 "${PATCH[@]}" --features "$FEATURES" --target-dir target/cuda --bin mmsim
 if [[ "${1:-}" == "--tests" ]]; then
   # The model's tests, CUDA ones included, as a binary to run there. Selecting services too
