@@ -7,12 +7,12 @@ cd "$(dirname "$0")/.."
 # cudarc picks its CUDA API version at build time; the GPU machine's driver speaks CUDA 13.
 export CUDARC_CUDA_VERSION="${CUDARC_CUDA_VERSION:-13000}"
 FEATURES="${FEATURES:-cuda,host-profile}"
-# Three of burn's crates patched (scripts/patches/), for a build without autotune:
+# Five of burn's and CubeCL's crates patched (scripts/patches/), for a build without autotune:
 # burn-cubecl-fusion takes the fused matrix products' kernel from MMSIM_FUSED_MATMUL, and
 # burn-cubecl the attention kernel from MMSIM_ATTENTION, instead of always burn's defaults, so
 # that the candidates autotune would time can be compared on the GPU (docs/GPU.md). With
-# MMSIM_MATMUL=cublas, burn-cubecl runs the matrix products through cuBLAS, unfused, and
-# cubecl-cuda's streams are blocking so that cuBLAS's legacy stream orders with them.
+# MMSIM_MATMUL=cublas, burn-cubecl runs the matrix products through cuBLAS, unfused, from
+# CubeCL's server thread (cubecl-runtime's submit_on_server, cubecl-cuda's external_resources).
 # The patched sources go in through `--config`, which rewrites Cargo.lock's entries for them:
 # the lock is restored.
 cargo fetch --locked --target x86_64-unknown-linux-gnu
@@ -35,7 +35,8 @@ patched() { # crate, version, patch files in order: the crate's own .crate sourc
 }
 patched burn-cubecl-fusion 0.21.0 burn-cubecl-fusion-matmul-selector.patch burn-cubecl-fusion-matmul-route.patch
 patched burn-cubecl 0.21.0 burn-cubecl-attention-selector.patch burn-cubecl-cublas-matmul.patch
-patched cubecl-cuda 0.10.0 cubecl-cuda-streams-for-cublas.patch
+patched cubecl-cuda 0.10.0 cubecl-cuda-external-resources.patch
+patched cubecl-runtime 0.10.0 cubecl-runtime-submit-on-server.patch
 cargo build --release -j2 "${PATCH[@]}" --features "$FEATURES" --target-dir target/cuda --bin mmsim
 if [[ "${1:-}" == "--tests" ]]; then
   # The model's tests, CUDA ones included, as a binary to run there. Selecting services too

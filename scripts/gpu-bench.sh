@@ -10,7 +10,7 @@
 #        fused matrix products' kernel (see `products`), SELECTORS= those `products` compares,
 #        MMSIM_ATTENTION= the attention kernel (see `attention`), ATTENTIONS= those `attention` compares
 #        MMSIM_MATMUL=cublas the matrix products through cuBLAS, cublas:F those of F FLOPs or more
-#        (also cublas-stream, and unfused and probe to measure; docs/GPU.md; cubek, burn's, unset;
+#        (also unfused, to measure; docs/GPU.md; cubek, burn's, unset;
 #        the `cublas` step takes it as MATMUL=)
 #        (`pick` sets the two kernels to the fastest the steps before it measured)
 set -uo pipefail
