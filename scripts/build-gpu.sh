@@ -12,7 +12,7 @@ FEATURES="${FEATURES:-cuda,host-profile}"
 # burn-cubecl the attention kernel from MMSIM_ATTENTION, instead of always burn's defaults, so
 # that the candidates autotune would time can be compared on the GPU (docs/GPU.md). With
 # MMSIM_MATMUL=cublas, burn-cubecl runs the matrix products through cuBLAS, unfused, from
-# CubeCL's server thread (cubecl-runtime's submit_on_server, cubecl-cuda's external_resources).
+# CubeCL's server thread (cubecl-runtime's submit_on_server, cubecl-cuda's run_external).
 # The patched sources go in through `--config`, which rewrites Cargo.lock's entries for them:
 # the lock is restored.
 cargo fetch --locked --target x86_64-unknown-linux-gnu
@@ -35,7 +35,7 @@ patched() { # crate, version, patch files in order: the crate's own .crate sourc
 }
 patched burn-cubecl-fusion 0.21.0 burn-cubecl-fusion-matmul-selector.patch burn-cubecl-fusion-matmul-route.patch
 patched burn-cubecl 0.21.0 burn-cubecl-attention-selector.patch burn-cubecl-cublas-matmul.patch
-patched cubecl-cuda 0.10.0 cubecl-cuda-external-resources.patch
+patched cubecl-cuda 0.10.0 cubecl-cuda-run-external.patch
 patched cubecl-runtime 0.10.0 cubecl-runtime-submit-on-server.patch
 cargo build --release -j2 "${PATCH[@]}" --features "$FEATURES" --target-dir target/cuda --bin mmsim
 if [[ "${1:-}" == "--tests" ]]; then
