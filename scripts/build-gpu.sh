@@ -34,7 +34,7 @@ patched() { # crate, version, patch files in order: the crate's own .crate sourc
   PATCH+=(--config "patch.crates-io.$crate.path='$dir'")
 }
 patched burn-cubecl-fusion 0.21.0 burn-cubecl-fusion-matmul-selector.patch burn-cubecl-fusion-matmul-route.patch
-patched burn-cubecl 0.21.0 burn-cubecl-attention-selector.patch burn-cubecl-cublas-matmul.patch
+patched burn-cubecl 0.21.0 burn-cubecl-attention-selector.patch burn-cubecl-cublas-matmul.patch burn-cubecl-flash-attention-f16.patch
 patched cubecl-cuda 0.10.0 cubecl-cuda-run-external.patch
 patched cubecl-runtime 0.10.0 cubecl-runtime-submit-on-server.patch
 cargo build --release -j2 "${PATCH[@]}" --features "$FEATURES" --target-dir target/cuda --bin mmsim
