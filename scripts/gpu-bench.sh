@@ -10,8 +10,7 @@
 #        fused matrix products' kernel (see `products`), SELECTORS= those `products` compares,
 #        MMSIM_ATTENTION= the attention kernel (see `attention`), ATTENTIONS= those `attention` compares
 #        MMSIM_MATMUL=cublas the matrix products through cuBLAS, cublas:F those of F FLOPs or more
-#        (also unfused, to measure; docs/GPU.md; cubek, burn's, unset;
-#        the `cublas` step takes it as MATMUL=)
+#        (also unfused, to measure; docs/GPU.md; cubek, burn's, unset), for any step
 #        (`pick` sets the two kernels to the fastest the steps before it measured)
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -113,9 +112,6 @@ for what in "$@"; do
       done ;;
     cublas-ops) # the matrix products (checked against element-wise sums first) with cuBLAS
       step cublas-products ${LIMIT:-90} env MMSIM_MATMUL=cublas $B bench ops --device cuda --json --repeats 10 --only products ;;
-    cublas) # sampling, batch 1 and 16 and the 20-step clip, with cuBLAS's products (f32 operands):
-      # all of them, or with MATMUL=cublas:F those of at least F FLOPs
-      step burn-paper-${MATMUL:-cublas}-f32 ${LIMIT:-200} env MMSIM_MATMUL=${MATMUL:-cublas} $B bench model --preset paper --device cuda --json --conv gemm --compute f32 --batch 1,16 --clip-steps 20 --train-batch 0 --repeats 5 ${EXTRA:-} ;;
     pick) # the fastest attention and fused-matmul kernels of the `attention` and `products` steps
       # before it become MMSIM_ATTENTION and MMSIM_FUSED_MATMUL for the steps after it (an
       # attention farther from the naive one than its precision allows is not picked)
