@@ -8,9 +8,10 @@
 #        MB= and TB= the training step's micro-batch and batch (2 and 18),
 #        AUTOTUNE= (CubeCL's autotune level, for a cuda-autotune build), MMSIM_FUSED_MATMUL= the
 #        fused matrix products' kernel (see `products`), SELECTORS= those `products` compares,
-#        MMSIM_ATTENTION= the attention kernel (see `attention`), ATTENTIONS= those `attention` compares
-#        MMSIM_MATMUL=cublas the matrix products through cuBLAS, cublas:F those of F FLOPs or more
-#        (also unfused, to measure; docs/GPU.md; cubek, burn's, unset), for any step
+#        MMSIM_ATTENTION= the attention kernel (see `attention`; unset, the 8-plane flash kernel),
+#        ATTENTIONS= those `attention` compares, MMSIM_MATMUL= the matrix products' route for any
+#        step: cuBLAS unset, cublas:F cuBLAS for those of F FLOPs or more, cubek burn's fused
+#        kernels, unfused[:F] cubek unfused, to measure (docs/GPU.md)
 #        (`pick` sets the two kernels to the fastest the steps before it measured)
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -46,7 +47,8 @@ TOML
 config > cubecl.toml
 P=$W/profile-dir; mkdir -p $P && config profile > $P/cubecl.toml
 export LD_LIBRARY_PATH="$G/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
-# cuBLAS, for MMSIM_MATMUL=cublas: the machine has no CUDA toolkit, but PyTorch's wheel carries one.
+# cuBLAS: the lent machines have it in /usr/local/cuda (in the loader's cache); PyTorch's wheel
+# carries one too, added in case.
 CUBLAS=$(python3 -c 'import glob, site; print(next(iter(sorted(glob.glob(site.getsitepackages()[0] + "/nvidia/**/libcublas.so.*", recursive=True))), ""))')
 [[ -n "$CUBLAS" ]] && export LD_LIBRARY_PATH="$LD_LIBRARY_PATH:$(dirname "$CUBLAS")" && echo "cuBLAS: $CUBLAS"
 # services=info logs every measurement as it is made, so a crash keeps the earlier ones.
@@ -90,8 +92,9 @@ for what in "$@"; do
     # Short variants for a call with little device time left.
     paper-quick) step burn-paper-quick 240 $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1,16 --clip-steps 20 --train-batch 0 --repeats 3 ;;
     paper-b1) step burn-paper-b1 ${LIMIT:-400} $B bench model --preset paper --device cuda --json --conv ${CONV:-gemm} --compute ${COMPUTE:-f32} --batch 1 --clip-steps 20 --train-batch 0 --repeats 3 ${EXTRA:-} ;;
-    paper-b16) step burn-paper-b16 ${LIMIT:-120} $B bench model --preset paper --device cuda --json --conv gemm --compute ${COMPUTE:-f32} --batch 16 --clip-steps 0 --train-batch 0 --repeats 5 ${EXTRA:-} ;;
+    paper-b16) step burn-paper-b16 ${LIMIT:-120} $B bench model --preset paper --device cuda --json --conv ${CONV:-gemm} --compute ${COMPUTE:-f32} --batch 16 --clip-steps 0 --train-batch 0 --repeats 5 ${EXTRA:-} ;;
     profile-b1) step burn-paper-profile ${LIMIT:-200} env -C $P $B bench model --preset paper --device cuda --json --conv gemm --compute ${COMPUTE:-f32} --batch 1 --clip-steps 0 --train-batch 0 --repeats 2 ${EXTRA:-} ;;
+    profile-b16) step burn-paper-profile-b16 ${LIMIT:-200} env -C $P $B bench model --preset paper --device cuda --json --conv gemm --compute ${COMPUTE:-f32} --batch 16 --clip-steps 0 --train-batch 0 --repeats 2 ${EXTRA:-} ;;
     profile-train) # per-kernel time of one training step, batch TB= (2) in micro-batches of MB= (TB); the profile
       # log holds the denoising step first (before 2026-12-20 the profiled step was the first to use
       # the update's Adam-moment kernels)

@@ -160,8 +160,8 @@ pub fn fast_settings(spec: DeviceSpec) -> Kernels {
             split_k: 0,
             split_k_dense: 0,
         },
-        // Naive attention was a quarter faster than `module::attention` as a single bf16 op on
-        // an H200, and no faster in a 20-step clip (`bench model --attention naive`).
+        // `module::attention`, which the GPU build runs as cubek's tensor-core flash kernel:
+        // 2.9x burn's fallback and 2.4x the naive attention as a single op (H200, 2026-12-21).
         DeviceSpec::Cuda(_) => Kernels {
             conv: ConvMode::Gemm,
             compute: Compute::F32,
