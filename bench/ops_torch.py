@@ -18,7 +18,8 @@ def main():
     args = p.parse_args()
     dev = "cuda"
 
-    def time_it(op, shape, variant, flops, f):
+    def time_it(op, shape, variant, flops, f, per=1):
+        """The median ms of `f`, divided by `per` (the links of a chain)."""
         f()
         torch.cuda.synchronize()
         ms = []
@@ -27,7 +28,7 @@ def main():
             f()
             torch.cuda.synchronize()
             ms.append((time.perf_counter() - t) * 1e3)
-        m = sorted(ms)[len(ms) // 2]
+        m = sorted(ms)[len(ms) // 2] / per
         print(json.dumps({"op": op, "shape": shape, "variant": variant, "ms": m, "tflops": flops / (m / 1e3) / 1e12}))
 
     n = 4096
@@ -51,6 +52,19 @@ def main():
         q = torch.randn(bn, heads, length, dh, device=dev, dtype=dt)
         time_it("attention", f"[{bn},{heads},{length},{dh}]", f"torch sdpa {name}", flops,
                 lambda: F.scaled_dot_product_attention(q, q, q))
+
+    # Batch 1's small kernels (mmsim's `--only small` rows).
+    for ch, px in [(128, 64), (512, 8)]:
+        x = torch.randn(12, ch, px, px, device=dev)
+        time_it("group norm", f"[12,{ch},{px},{px}]", "torch f32 (TB/s)", 2 * x.numel() * 4, lambda: F.group_norm(x, 32))
+    links, x = 100, torch.randn(12, 4096, device=dev)
+
+    def chain():
+        y = x
+        for _ in range(links):
+            y = y - y.mean(1, keepdim=True)
+        return y
+    time_it("mean-subtract chain", f"[12,4096] x{links}", "torch f32, per link", 0, chain, per=links)
 
     # Forward and backward at the `paper` model's batch-2 training shapes (mmsim's
     # `BackwardBench`): f32 tensors, the convolutions and attention under bf16 autocast.

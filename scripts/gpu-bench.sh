@@ -115,6 +115,9 @@ for what in "$@"; do
       done ;;
     cublas-ops) # the matrix products (checked against element-wise sums first) with cuBLAS
       step cublas-products ${LIMIT:-90} env MMSIM_MATMUL=cublas $B bench ops --device cuda --json --repeats 10 --only products ;;
+    small) # batch 1's small kernels (group norm at batch-1 shapes, a chain of small reductions), both frameworks
+      step burn-small ${LIMIT:-60} $B bench ops --device cuda --json --repeats 10 --only small
+      step torch-ops 90 python3 bench/ops_torch.py --repeats 10 ;;
     pick) # the fastest attention and fused-matmul kernels of the `attention` and `products` steps
       # before it become MMSIM_ATTENTION and MMSIM_FUSED_MATMUL for the steps after it (an
       # attention farther from the naive one than its precision allows is not picked)

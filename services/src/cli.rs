@@ -182,6 +182,9 @@ pub enum OpsGroup {
     Products,
     /// The `attention` rows
     Attention,
+    /// The batch-1 sizes, where a step is thousands of small kernels: group norm at the `paper`
+    /// model's batch-1 shapes, and a chain of small reductions (what one launch costs)
+    Small,
 }
 
 #[derive(Debug, Subcommand)]

@@ -175,6 +175,28 @@ impl OnBackend for OpsBench {
                 }
             }
         }
+
+        // Batch 1, where a denoising step is some 4,000 kernels of a few MB each: group norm
+        // at the first and last level of the `paper` UNet (12 frames), and a chain of 100
+        // mean-subtractions of 12 rows of 4,096, each a reduction and its broadcast, timed per
+        // link: what a small kernel costs as each framework launches it.
+        if wanted(OpsGroup::Small) {
+            for (ch, px) in [(128, 64), (512, 8)] {
+                let x = Tensor::<B, 4>::random([12, ch, px, px], Distribution::Normal(0.0, 1.0), &device);
+                let bytes = 2.0 * (12 * ch * px * px * 4) as f64;
+                for mode in [NormMode::Matmul, NormMode::Reduce] {
+                    let norm = GroupNorm::new(32, ch, &device).with_mode(mode);
+                    let ms = time::<B, _>(&device, r, || norm.forward(x.clone())).ms;
+                    let (shape, variant) = (format!("[12,{ch},{px},{px}]"), format!("{mode:?} f32 (TB/s)"));
+                    rows.push(Row::new("group norm", shape, variant, bytes, ms));
+                }
+            }
+            let links = 100;
+            let x = Tensor::<B, 2>::random([12, 4096], Distribution::Normal(0.0, 1.0), &device);
+            let chain = || (0..links).fold(x.clone(), |x, _| x.clone() - x.mean_dim(1));
+            let ms = time::<B, _>(&device, r, chain).ms / links as f64;
+            rows.push(Row::new("mean-subtract chain", format!("[12,4096] x{links}"), "f32, per link".into(), 0.0, ms));
+        }
         rows
     }
 }
