@@ -7,8 +7,7 @@
 //! both: burn's `conv2d` ([`ConvMode::Native`], fastest on the CPU backend) and an im2col
 //! through one large matrix product ([`ConvMode::Gemm`]: the nine shifted views of the padded
 //! input concatenated on channels, multiplied by the `[O, 9C]` weight), which takes burn's much
-//! faster matmul path on the GPU. [`ConvMode::GemmPixels`] is the same product transposed, with
-//! the pixels as rows, to measure which layout burn's matmul kernel prefers.
+//! faster matmul path on the GPU.
 
 use burn::module::Param;
 use burn::nn::Initializer;
@@ -50,12 +49,9 @@ impl Compute {
 pub enum ConvMode {
     #[default]
     Native,
-    /// im2col, `[O, 9C] @ [9C, N·H·W]`.
+    /// im2col, `[O, 9C] @ [9C, N·H·W]`. (The same product with the pixels as rows was slower
+    /// on the GPU with cubek and with cuBLAS, 2026-12-19 and 21, and is gone.)
     Gemm,
-    /// im2col with the pixels as rows, `[N·H·W, 9C] @ [9C, O]` (inference; training takes
-    /// [`ConvMode::Gemm`]'s form).
-    #[serde(rename = "gemm-pixels")]
-    GemmPixels,
 }
 
 /// How group normalisation sums its groups; both keep the statistics in f32.
@@ -296,8 +292,7 @@ impl<B: Backend> Conv2d<B> {
                 );
                 self.compute.output(y)
             }
-            ConvMode::GemmPixels if !B::ad_enabled(&x.device()) => self.forward_pixels(x),
-            ConvMode::Gemm | ConvMode::GemmPixels => self.forward_gemm(x),
+            ConvMode::Gemm => self.forward_gemm(x),
         };
         let [n, o, _, _] = y.dims();
         y + per_channel(self.bias.val(), [n, o, 1, 1], 1)
@@ -353,28 +348,6 @@ impl<B: Backend> Conv2d<B> {
         } else {
             y.reshape([g, o, n / g, ho, wo]).swap_dims(1, 2).reshape([n, o, ho, wo])
         }
-    }
-
-    /// [`Self::forward_gemm`]'s product with the pixels as rows, `[N·Ho·Wo, K] @ [K, O]`:
-    /// the windows laid out channels-last by one copy, the weight as a transposed view.
-    fn forward_pixels(&self, x: Tensor<B, 4>) -> Tensor<B, 4> {
-        let [n, c, h, w] = x.dims();
-        let [o, _, k, _] = self.weight.dims();
-        let s = self.stride;
-        let (ho, wo) = (h.div_ceil(s), w.div_ceil(s));
-        let x = self.compute.cast(x);
-        let rows = if k == 1 {
-            let x = if s == 1 { x } else { x.slice(s![.., .., 0..h;2, 0..w;2]) };
-            x.permute([0, 2, 3, 1]).reshape([n * ho * wo, c])
-        } else {
-            let xp = pad_zeros(x, [(0, 0), (0, 0), (1, 1), (1, 1)]);
-            let windows: Tensor<B, 6> = xp.unfold::<5, _>(2, 3, s).unfold(3, 3, s);
-            // [N, Ho, Wo, C, 3, 3]: channels outer, (dy, dx) inner, as in `[O, C, 3, 3]`.
-            windows.permute([0, 2, 3, 1, 4, 5]).reshape([n * ho * wo, 9 * c])
-        };
-        let weight = self.compute.cast(self.weight.val().reshape([o, k * k * c]).transpose());
-        let y = self.compute.output(rows.matmul(weight));
-        y.reshape([n, ho, wo, o]).permute([0, 3, 1, 2])
     }
 }
 
@@ -603,12 +576,10 @@ mod tests {
             let x = Tensor::<TestBackend, 4>::random([2, 5, 8, 6], Distribution::Normal(0.0, 1.0), &device);
             let native = conv.forward(x.clone());
             let gemm = Conv2d { mode: ConvMode::Gemm, ..conv.clone() };
-            let pixels = Conv2d { mode: ConvMode::GemmPixels, ..conv.clone() };
             // Without autodiff the windows are a strided view; with it, a concatenation.
             let tracked = Conv2d::<Autodiff<TestBackend>>::from_inner(gemm.clone());
             for (path, y) in [
                 ("view", gemm.forward(x.clone())),
-                ("pixels", pixels.forward(x.clone())),
                 ("cat", tracked.forward(Tensor::from_inner(x.clone())).inner()),
             ] {
                 assert_eq!(native.dims(), y.dims(), "k={k} s={s} {path}");
@@ -624,7 +595,7 @@ mod tests {
         let x = Tensor::<B, 4>::random([2, 8, 6, 6], Distribution::Normal(0.0, 1.0), device);
         assert_eq!(Compute::Bf16.cast(x.clone()).dtype(), DType::BF16);
         assert_eq!(Compute::Bf16.output(Compute::Bf16.cast(x.clone())).dtype(), DType::F32);
-        for mode in [ConvMode::Native, ConvMode::Gemm, ConvMode::GemmPixels] {
+        for mode in [ConvMode::Native, ConvMode::Gemm] {
             let conv = Conv2d::<B>::new(8, 16, 3, 1, device)
                 .with_kernels(Kernels { conv: mode, ..Default::default() });
             let reference = conv.forward(x.clone());

@@ -523,7 +523,7 @@ pub struct BenchModelArgs {
     /// Sampler steps of the clip latencies (0: no clip)
     #[arg(long, value_delimiter = ',', default_value = "10,20,50")]
     pub clip_steps: Vec<usize>,
-    /// `native`, `gemm` or `gemm-pixels` convolutions (default: the device's fast choice)
+    /// `native` or `gemm` convolutions (default: the device's fast choice)
     #[arg(long)]
     pub conv: Option<String>,
     /// `f32` or `bf16` matrix work (default: the device's fast choice)

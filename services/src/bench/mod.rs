@@ -78,7 +78,7 @@ pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
             .map(|v| serde_json::from_str(&format!("\"{v}\"")).map_err(|_| anyhow!("{what}")))
             .transpose()
     }
-    let conv = parse(&args.conv, "`--conv` takes native, gemm or gemm-pixels")?;
+    let conv = parse(&args.conv, "`--conv` takes native or gemm")?;
     let compute = parse(&args.compute, "`--compute` takes f32 or bf16")?;
     let norm = parse(&args.norm, "`--norm` takes matmul or reduce")?;
     let attention = parse(&args.attention, "`--attention` takes module or naive")?;
