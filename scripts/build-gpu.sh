@@ -14,7 +14,7 @@ FEATURES="${FEATURES:-cuda,host-profile}"
 # MMSIM_MATMUL=cublas, burn-cubecl runs the matrix products through cuBLAS, unfused, from
 # CubeCL's server thread (cubecl-runtime's submit_on_server, cubecl-cuda's run_external).
 # The patched sources go in through `--config`, which rewrites Cargo.lock's entries for them:
-# the lock is restored.
+# the lock is restored on exit, so do not commit Cargo.lock while this runs.
 cargo fetch --locked --target x86_64-unknown-linux-gnu
 mkdir -p target/cuda && cp Cargo.lock target/cuda/Cargo.lock.orig
 trap 'cp target/cuda/Cargo.lock.orig Cargo.lock' EXIT
