@@ -43,8 +43,10 @@ def main():
         x = torch.randn(bn, ch, px, px, device=dev, dtype=dt)
         w = torch.randn(ch, ch, 3, 3, device=dev, dtype=dt)
         time_it("conv3x3", f"[{bn},{ch},{px},{px}]->{ch}", f"torch {name}", flops, lambda: F.conv2d(x, w, padding=1))
-    x = torch.randn(bn, ch, px, px, device=dev)
-    time_it("group norm", f"[{bn},{ch},{px},{px}]", "torch f32 (TB/s)", 2 * x.numel() * 4, lambda: F.group_norm(x, 32))
+    # Group norm at that shape and at batch 1's (mmsim's `--only small` rows).
+    for n, c, side in [(bn, ch, px), (12, 128, 64), (12, 512, 8)]:
+        x = torch.randn(n, c, side, side, device=dev)
+        time_it("group norm", f"[{n},{c},{side},{side}]", "torch f32 (TB/s)", 2 * x.numel() * 4, lambda: F.group_norm(x, 32))
 
     heads, length, dh = 4, 1024, 64
     flops = 4 * bn * heads * length * length * dh
@@ -53,10 +55,7 @@ def main():
         time_it("attention", f"[{bn},{heads},{length},{dh}]", f"torch sdpa {name}", flops,
                 lambda: F.scaled_dot_product_attention(q, q, q))
 
-    # Batch 1's small kernels (mmsim's `--only small` rows).
-    for ch, px in [(128, 64), (512, 8)]:
-        x = torch.randn(12, ch, px, px, device=dev)
-        time_it("group norm", f"[12,{ch},{px},{px}]", "torch f32 (TB/s)", 2 * x.numel() * 4, lambda: F.group_norm(x, 32))
+    # What a small kernel costs: a chain of mean-subtractions, timed per link (`--only small`).
     links, x = 100, torch.randn(12, 4096, device=dev)
 
     def chain():

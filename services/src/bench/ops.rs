@@ -132,19 +132,7 @@ impl OnBackend for OpsBench {
                     push("conv3x3", shape, format!("{mode:?} {c:?}"), flops, ms);
                 }
             }
-            let bytes = 2.0 * (bn * ch * px * px * 4) as f64;
-            for mode in [NormMode::Matmul, NormMode::Reduce] {
-                let norm = GroupNorm::new(32, ch, &device).with_mode(mode);
-                // Reported as TB/s of f32 traffic (one read, one write), not FLOP/s.
-                let ms = time::<B, _>(&device, r, || norm.forward(x.clone())).ms;
-                push(
-                    "group norm",
-                    format!("[{bn},{ch},{px},{px}]"),
-                    format!("{mode:?} f32 (TB/s)"),
-                    bytes,
-                    ms,
-                );
-            }
+            rows.extend(group_norm_rows::<B>(x, &device, r));
         }
 
         // Spatial self-attention at 32 px, 4 heads of 64 over 1024 tokens: 192 images (12
@@ -183,19 +171,19 @@ impl OnBackend for OpsBench {
         if wanted(OpsGroup::Small) {
             for (ch, px) in [(128, 64), (512, 8)] {
                 let x = Tensor::<B, 4>::random([12, ch, px, px], Distribution::Normal(0.0, 1.0), &device);
-                let bytes = 2.0 * (12 * ch * px * px * 4) as f64;
-                for mode in [NormMode::Matmul, NormMode::Reduce] {
-                    let norm = GroupNorm::new(32, ch, &device).with_mode(mode);
-                    let ms = time::<B, _>(&device, r, || norm.forward(x.clone())).ms;
-                    let (shape, variant) = (format!("[12,{ch},{px},{px}]"), format!("{mode:?} f32 (TB/s)"));
-                    rows.push(Row::new("group norm", shape, variant, bytes, ms));
-                }
+                rows.extend(group_norm_rows::<B>(x, &device, r));
             }
             let links = 100;
             let x = Tensor::<B, 2>::random([12, 4096], Distribution::Normal(0.0, 1.0), &device);
             let chain = || (0..links).fold(x.clone(), |x, _| x.clone() - x.mean_dim(1));
             let ms = time::<B, _>(&device, r, chain).ms / links as f64;
-            rows.push(Row::new("mean-subtract chain", format!("[12,4096] x{links}"), "f32, per link".into(), 0.0, ms));
+            rows.push(Row::new(
+                "mean-subtract chain",
+                format!("[12,4096] x{links}"),
+                "f32, per link".into(),
+                0.0,
+                ms,
+            ));
         }
         rows
     }
@@ -293,6 +281,21 @@ fn attention_name(mode: AttentionMode) -> &'static str {
         AttentionMode::Module => "burn",
         AttentionMode::Naive => "naive",
     }
+}
+
+/// Group norm (32 groups) of `x` with each [`NormMode`], reported as TB/s of f32 traffic (one
+/// read, one write), not FLOP/s.
+fn group_norm_rows<B: Backend>(x: Tensor<B, 4>, device: &B::Device, repeats: usize) -> Vec<Row> {
+    let [n, c, h, w] = x.dims();
+    let bytes = 2.0 * (n * c * h * w * 4) as f64;
+    [NormMode::Matmul, NormMode::Reduce]
+        .into_iter()
+        .map(|mode| {
+            let norm = GroupNorm::new(32, c, device).with_mode(mode);
+            let ms = time::<B, _>(device, repeats, || norm.forward(x.clone())).ms;
+            Row::new("group norm", format!("[{n},{c},{h},{w}]"), format!("{mode:?} f32 (TB/s)"), bytes, ms)
+        })
+        .collect()
 }
 
 /// Fails the bench when a matrix product differs from the same product summed element-wise, in
