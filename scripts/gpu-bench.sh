@@ -12,7 +12,7 @@
 #        ATTENTIONS= those `attention` compares, MMSIM_MATMUL= the matrix products' route for any
 #        step: cuBLAS unset, cublas:F cuBLAS for those of F FLOPs or more, cubek burn's fused
 #        kernels, unfused[:F] cubek unfused, to measure (docs/GPU.md); MMSIM_REDUCE= the fused
-#        reductions' routine (see `reduces`), REDUCES= those `reduces` compares
+#        reductions' routine (see `reduces`), REDUCES= those `reduces` compares, NORMS= its group-norm modes
 #        (`pick` sets the two kernels to the fastest the steps before it measured)
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -119,11 +119,15 @@ for what in "$@"; do
     small) # batch 1's small kernels (group norm at batch-1 shapes, a chain of small reductions), both frameworks
       step burn-small ${LIMIT:-60} $B bench ops --device cuda --json --repeats 10 --only small
       step torch-ops 90 python3 bench/ops_torch.py --repeats 10 ;;
-    reduces) # the small-kernel rows and the batch-1 clip with each fused-reduction routine of REDUCES=
-      # (the patched burn-cubecl-fusion reads MMSIM_REDUCE; fused_unit is burn's default)
-      for red in ${REDUCES:-fused_unit fused_plane fused_cube}; do
-        step $red-small ${LIMIT:-60} env MMSIM_REDUCE=$red $B bench ops --device cuda --json --repeats 10 --only small
-        step $red-paper-b1 ${LIMIT:-60} env MMSIM_REDUCE=$red $B bench model --preset paper --device cuda --json --batch 1 --clip-steps 20 --train-batch 0 --repeats 3
+    reduces) # the small-kernel rows, and the batch-1 clip with each group-norm mode of NORMS=, for
+      # each fused-reduction routine of REDUCES= (the patched burn-cubecl-fusion reads
+      # MMSIM_REDUCE; `unset` is burn's own choice, which runs a broadcasted block's unfused)
+      for red in ${REDUCES:-unset fused_unit fused_plane fused_cube}; do
+        r=(env MMSIM_REDUCE=$red); [[ $red == unset ]] && r=(env -u MMSIM_REDUCE)
+        step $red-small ${LIMIT:-60} "${r[@]}" $B bench ops --device cuda --json --repeats 10 --only small
+        for norm in ${NORMS:-reduce rows}; do
+          step $red-$norm-paper-b1 ${LIMIT:-60} "${r[@]}" $B bench model --preset paper --device cuda --json --batch 1 --clip-steps 20 --train-batch 0 --repeats 3 --norm $norm
+        done
       done ;;
     pick) # the fastest attention and fused-matmul kernels of the `attention` and `products` steps
       # before it become MMSIM_ATTENTION and MMSIM_FUSED_MATMUL for the steps after it (an

@@ -61,8 +61,13 @@ pub enum NormMode {
     /// Products with a ones vector: ten times faster than the reductions on the CPU backend.
     #[default]
     Matmul,
-    /// The backend's reductions: on the GPU an f32 product would run in TF32.
+    /// The backend's reductions, long rows folded first ([`row_sum`]): on the GPU an f32
+    /// product would run in TF32.
     Reduce,
+    /// The backend's reductions over whole rows, for a reduction routine that spreads one row
+    /// over many threads (the GPU build's `MMSIM_REDUCE=fused_cube`): two reductions a group
+    /// norm instead of four.
+    Rows,
 }
 
 /// How attention is computed; both give the same result.
@@ -479,6 +484,10 @@ impl<B: Backend> GroupNorm<B> {
                 let mean = |t: Tensor<B, 2>| row_sum(t).div_scalar(len as f32);
                 (mean(g.clone()), mean(g.clone().square()))
             }
+            NormMode::Rows => {
+                let mean = |t: Tensor<B, 2>| t.mean_dim(1);
+                (mean(g.clone()), mean(g.clone().square()))
+            }
         };
         let var = (mean_square - mean.clone().square()).clamp_min(0.0);
         let y = (g - mean) / (var + self.epsilon).sqrt();
@@ -671,7 +680,7 @@ mod tests {
             let c = dims[1];
             let burns =
                 burn::nn::GroupNormConfig::new(groups, c).init::<TestBackend>(&device).forward(x.clone());
-            for mode in [NormMode::Matmul, NormMode::Reduce] {
+            for mode in [NormMode::Matmul, NormMode::Reduce, NormMode::Rows] {
                 let ours =
                     GroupNorm::<TestBackend>::new(groups, c, &device).with_mode(mode).forward(x.clone());
                 let err = (ours - burns.clone()).abs().max().into_scalar();

@@ -288,7 +288,7 @@ fn attention_name(mode: AttentionMode) -> &'static str {
 fn group_norm_rows<B: Backend>(x: Tensor<B, 4>, device: &B::Device, repeats: usize) -> Vec<Row> {
     let [n, c, h, w] = x.dims();
     let bytes = 2.0 * (n * c * h * w * 4) as f64;
-    [NormMode::Matmul, NormMode::Reduce]
+    [NormMode::Matmul, NormMode::Reduce, NormMode::Rows]
         .into_iter()
         .map(|mode| {
             let norm = GroupNorm::new(32, c, device).with_mode(mode);
