@@ -122,7 +122,7 @@ for what in "$@"; do
     reduces) # the small-kernel rows, and the batch-1 clip with each group-norm mode of NORMS=, for
       # each fused-reduction routine of REDUCES= (the patched burn-cubecl-fusion reads
       # MMSIM_REDUCE; `unset` is burn's own choice, which runs a broadcasted block's unfused)
-      for red in ${REDUCES:-unset fused_unit fused_plane fused_cube}; do
+      for red in ${REDUCES:-unset fused_unit fused_plane fused_cube auto}; do
         r=(env MMSIM_REDUCE=$red); [[ $red == unset ]] && r=(env -u MMSIM_REDUCE)
         step $red-small ${LIMIT:-60} "${r[@]}" $B bench ops --device cuda --json --repeats 10 --only small
         for norm in ${NORMS:-reduce rows}; do
