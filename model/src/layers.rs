@@ -64,9 +64,9 @@ pub enum NormMode {
     /// The backend's reductions, long rows folded first ([`row_sum`]): on the GPU an f32
     /// product would run in TF32.
     Reduce,
-    /// The backend's reductions over whole rows, for a reduction routine that spreads one row
-    /// over many threads (the GPU build's `MMSIM_REDUCE=fused_cube`): two reductions a group
-    /// norm instead of four.
+    /// The backend's reductions over whole rows, two a group norm instead of four, for a
+    /// reduction routine that spreads one row over many threads (the GPU build with
+    /// `MMSIM_REDUCE` set, docs/GPU.md).
     Rows,
 }
 
