@@ -109,6 +109,8 @@ impl SimulatorConfig {
         self.modalities.iter().position(|x| *x == m)
     }
 
+    /// The implementation of the heavy operations: the UNet's, and the convolutions of the
+    /// frame encoder and the tactile expert.
     pub fn with_kernels(mut self, k: Kernels) -> Self {
         self.unet.kernels = k;
         self

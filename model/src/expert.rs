@@ -23,7 +23,7 @@ use burn::tensor::activation::gelu;
 use serde::{Deserialize, Serialize};
 use shared_types::Modality;
 
-use crate::layers::{Conv2d, Dense, conv_params, dense_params};
+use crate::layers::{Conv2d, Dense, Kernels, conv_params, dense_params};
 
 /// Sizes of the experts and projections.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -232,6 +232,19 @@ impl<B: Backend> ModalityEncoder<B> {
         let [h1, h2] = cfg.projection_hidden;
         let projection = Mlp::new(&[w, h1, h2, d], &PROJECTION_NORM, 0.0, device);
         Self { encoder, decoder, projection }
+    }
+
+    /// Its convolutions (the tactile expert's and decoder's) computed as `k` says (see
+    /// [`Conv2d::with_kernels`]).
+    pub fn with_conv_kernels(mut self, k: Kernels) -> Self {
+        let set = |convs: Vec<Conv2d<B>>| convs.into_iter().map(|c| c.with_kernels(k)).collect();
+        if let Encoder::Tactile(t) = &mut self.encoder {
+            t.convs = set(std::mem::take(&mut t.convs));
+        }
+        if let Some(Decoder::Tactile(t)) = &mut self.decoder {
+            t.convs = set(std::mem::take(&mut t.convs));
+        }
+        self
     }
 
     /// Encodes a batch of single-frame signals.

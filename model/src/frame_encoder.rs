@@ -8,7 +8,7 @@ use burn::prelude::*;
 use burn::tensor::activation::silu;
 use serde::{Deserialize, Serialize};
 
-use crate::layers::{Conv2d, Dense, conv_params};
+use crate::layers::{Conv2d, Dense, Kernels, conv_params};
 use crate::video::upsample2x;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -72,6 +72,14 @@ pub struct FrameEncoder<B: Backend> {
 }
 
 impl<B: Backend> FrameEncoder<B> {
+    /// Its convolutions computed as `k` says (see [`Conv2d::with_kernels`]).
+    pub fn with_conv_kernels(mut self, k: Kernels) -> Self {
+        let set = |convs: Vec<Conv2d<B>>| convs.into_iter().map(|c| c.with_kernels(k)).collect();
+        self.down = set(self.down);
+        self.up = set(self.up);
+        self
+    }
+
     /// # Shapes
     /// - `frames`: `[N, 3, S, S]` in [-1, 1] → `z_x`: `[N, latent]`
     pub fn encode(&self, frames: Tensor<B, 4>) -> Tensor<B, 2> {

@@ -35,14 +35,19 @@ impl SimulatorConfig {
         if let Err(e) = self.check() {
             panic!("{e}");
         }
+        // Every convolution as the UNet's: the frame encoder's and the tactile expert's kept
+        // burn's direct kernel on the GPU, 4 % of a profiled training step (docs/BENCHMARKS.md).
+        let k = self.unet.kernels;
         Simulator {
             encoders: self
                 .modalities
                 .iter()
-                .map(|m| ModalityEncoder::new(*m, &self.expert, self.feature_dim, device))
+                .map(|m| {
+                    ModalityEncoder::new(*m, &self.expert, self.feature_dim, device).with_conv_kernels(k)
+                })
                 .collect(),
             fusion: Fusion::new(self.fusion, self.modalities.len(), self.feature_dim, device),
-            frame_encoder: self.frame_encoder.init(device),
+            frame_encoder: self.frame_encoder.init(device).with_conv_kernels(k),
             unet: self.unet.init(device),
             config: self.clone(),
         }
@@ -431,6 +436,24 @@ mod tests {
     use super::*;
     use crate::TestBackend;
     use burn::tensor::Distribution;
+
+    #[test]
+    fn the_kernels_reach_the_frame_encoders_and_the_tactile_experts_convolutions() {
+        use crate::expert::{Decoder, Encoder};
+        use crate::layers::{ConvMode, Kernels};
+        let k = Kernels { conv: ConvMode::Gemm, ..Kernels::default() };
+        let c = SimulatorConfig::preset("tiny").unwrap().with_kernels(k);
+        let m = c.init::<TestBackend>(&Default::default());
+        let tactile = c.modality_index(Modality::HandForce).expect("the tiny preset has hand force");
+        let e = &m.encoders[tactile];
+        let (Encoder::Tactile(enc), Some(Decoder::Tactile(dec))) = (&e.encoder, &e.decoder) else {
+            panic!("hand force has no tactile expert and decoder");
+        };
+        let fe = &m.frame_encoder;
+        let convs: Vec<_> = [&fe.down, &fe.up, &enc.convs, &dec.convs].into_iter().flatten().collect();
+        assert_eq!(convs.len(), 2 * (c.frame_encoder.image_size / 4).trailing_zeros() as usize + 2 + 6);
+        assert!(convs.iter().all(|conv| conv.mode == ConvMode::Gemm));
+    }
 
     #[test]
     fn a_relative_modality_reads_the_change_since_the_present() {

@@ -675,6 +675,8 @@ pub struct FramesJob {
     pub learning_rate: f64,
     pub seed: u64,
     pub progress: bool,
+    /// How its convolutions are computed (the device's training choice).
+    pub kernels: model::layers::Kernels,
 }
 
 /// What `mmsim train-frames` reports: the reconstruction loss at the first and last step, and
@@ -712,7 +714,8 @@ impl OnAutodiff for FramesJob {
             bail!("`{}` has no training clips", self.data.display());
         }
         B::seed(&device, self.seed);
-        let mut fe: FrameEncoder<B> = cfg.frame_encoder.init(&device).fork(&device);
+        let mut fe: FrameEncoder<B> =
+            cfg.frame_encoder.init(&device).with_conv_kernels(self.kernels).fork(&device);
         let mut optim = burn::optim::AdamConfig::new().init::<B, FrameEncoder<B>>();
         let mut rng = ChaCha8Rng::seed_from_u64(self.seed);
         let s = cfg.image_size;

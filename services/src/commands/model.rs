@@ -6,7 +6,7 @@ use anyhow::{Result, anyhow};
 use model::config::SimulatorConfig;
 use model::frame_encoder::LatentSpread;
 
-use crate::backend::{Checkpointing, DeviceSpec, dispatch_autodiff};
+use crate::backend::{Checkpointing, DeviceSpec, dispatch_autodiff, training_settings};
 use crate::cli::{ModelInfoArgs, QuickstartArgs, TrainArgs, TrainFramesArgs};
 use crate::train::{FramesJob, TrainJob, read_config};
 
@@ -19,6 +19,7 @@ fn progress() -> bool {
 }
 
 pub fn train_frames(args: TrainFramesArgs) -> Result<ExitCode> {
+    let spec = device(&args.device)?;
     let job = FramesJob {
         data: args.data,
         out: args.out.clone(),
@@ -28,8 +29,9 @@ pub fn train_frames(args: TrainFramesArgs) -> Result<ExitCode> {
         learning_rate: args.learning_rate,
         seed: args.seed,
         progress: progress(),
+        kernels: training_settings(spec),
     };
-    let r = dispatch_autodiff(device(&args.device)?, Checkpointing::None, job)??;
+    let r = dispatch_autodiff(spec, Checkpointing::None, job)??;
     let z = r.spread;
     println!(
         "frame encoder: reconstruction loss {:.4} → {:.4}; z_x rms {:.3}, spread {:.3}, frame-to-frame change {:.3}; written to {}",
