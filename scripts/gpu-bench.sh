@@ -11,7 +11,7 @@
 #        MMSIM_ATTENTION= the attention kernel (see `attention`; unset, the 8-plane flash kernel),
 #        ATTENTIONS= those `attention` compares, MMSIM_MATMUL= the matrix products' route for any
 #        step: cuBLAS unset, cublas:F cuBLAS for those of F FLOPs or more, cubek burn's fused
-#        kernels, unfused[:F] cubek unfused, to measure (docs/GPU.md); MMSIM_REDUCE= the fused
+#        kernels, unfused[:F] cubek unfused, to measure (docs/GPU.md); MMSIM_REDUCE= the
 #        reductions' routine (see `reduces`), REDUCES= those `reduces` compares, NORMS= its group-norm modes
 #        (`pick` sets the two kernels to the fastest the steps before it measured)
 set -uo pipefail
@@ -94,8 +94,9 @@ for what in "$@"; do
     paper-quick) step burn-paper-quick 240 $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1,16 --clip-steps 20 --train-batch 0 --repeats 3 ;;
     paper-b1) step burn-paper-b1 ${LIMIT:-400} $B bench model --preset paper --device cuda --json --conv ${CONV:-gemm} --compute ${COMPUTE:-f32} --batch 1 --clip-steps 20 --train-batch 0 --repeats 3 ${EXTRA:-} ;;
     paper-b16) step burn-paper-b16 ${LIMIT:-120} $B bench model --preset paper --device cuda --json --conv ${CONV:-gemm} --compute ${COMPUTE:-f32} --batch 16 --clip-steps 0 --train-batch 0 --repeats 5 ${EXTRA:-} ;;
-    profile-b1) step burn-paper-profile ${LIMIT:-200} env -C $P $B bench model --preset paper --device cuda --json --conv gemm --compute ${COMPUTE:-f32} --batch 1 --clip-steps 0 --train-batch 0 --repeats 2 ${EXTRA:-} ;;
-    profile-b16) step burn-paper-profile-b16 ${LIMIT:-200} env -C $P $B bench model --preset paper --device cuda --json --conv gemm --compute ${COMPUTE:-f32} --batch 16 --clip-steps 0 --train-batch 0 --repeats 2 ${EXTRA:-} ;;
+    profile-b1|profile-b16) # per-kernel time of a denoising step at batch 1 or 16
+      b=${what#profile-b} name=burn-paper-profile; [[ $b == 16 ]] && name+=-b16
+      step $name ${LIMIT:-200} env -C $P $B bench model --preset paper --device cuda --json --conv gemm --compute ${COMPUTE:-f32} --batch $b --clip-steps 0 --train-batch 0 --repeats 2 ${EXTRA:-} ;;
     profile-train) # per-kernel time of one training step, batch TB= (2) in micro-batches of MB= (TB); the profile
       # log holds the denoising step first (before 2026-12-20 the profiled step was the first to use
       # the update's Adam-moment kernels)

@@ -484,10 +484,7 @@ impl<B: Backend> GroupNorm<B> {
                 let mean = |t: Tensor<B, 2>| row_sum(t).div_scalar(len as f32);
                 (mean(g.clone()), mean(g.clone().square()))
             }
-            NormMode::Rows => {
-                let mean = |t: Tensor<B, 2>| t.mean_dim(1);
-                (mean(g.clone()), mean(g.clone().square()))
-            }
+            NormMode::Rows => (g.clone().mean_dim(1), g.clone().square().mean_dim(1)),
         };
         let var = (mean_square - mean.clone().square()).clamp_min(0.0);
         let y = (g - mean) / (var + self.epsilon).sqrt();
