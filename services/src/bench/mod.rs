@@ -20,14 +20,31 @@ use crate::service::quantiles;
 use ::model::layers::Kernels;
 use host_profile::HostProfiler;
 
-/// Median wall milliseconds of a call, and of its host part.
+/// Median milliseconds of a call: wall time, and the CPU time the host spent on it.
 #[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize)]
 pub struct Timing {
     /// The call until the device has finished its work.
     pub ms: f64,
-    /// The call until it returns, before waiting for the device: the time the host takes to
-    /// issue the work. Near `ms`, the call is bound by the host (launch overhead), not the device.
+    /// The call until it returns, before waiting for the device. Near `ms`, the host did not
+    /// get ahead of the device: either it was busy issuing the work the whole time or it was
+    /// blocked (a full launch queue), which `host_cpu_ms` tells apart.
     pub host_ms: f64,
+    /// CPU time of the calling thread over that host part: near `host_ms`, the host is busy
+    /// issuing work (bound by launch overhead); well under it, the thread waited.
+    #[serde(default)]
+    pub host_cpu_ms: f64,
+    /// CPU time of every thread of the process over the whole call (the runtime's own threads
+    /// and a driver spinning while it waits for the device included).
+    #[serde(default)]
+    pub cpu_ms: f64,
+}
+
+/// CPU time of the calling thread or of the whole process, in milliseconds.
+fn cpu_ms(clock: libc::clockid_t) -> f64 {
+    let mut t = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: `t` is a valid timespec to write; both clocks exist on every Linux.
+    let _ = unsafe { libc::clock_gettime(clock, &mut t) };
+    t.tv_sec as f64 * 1e3 + t.tv_nsec as f64 / 1e6
 }
 
 /// Times `repeats` calls of `f` after a warm-up call, waiting for the device after each call;
@@ -49,25 +66,28 @@ fn time_profiled<B: Backend, T>(
     let _ = B::sync(device);
     drop(out);
     tracing::info!(seconds = t.elapsed().as_secs_f64(), "warm-up call");
-    let mut timed = || -> (Vec<f64>, Vec<f64>) {
-        (0..repeats)
-            .map(|_| {
-                let t = Instant::now();
-                let out = f();
-                let host = t.elapsed().as_secs_f64() * 1e3;
-                let _ = B::sync(device);
-                let ms = t.elapsed().as_secs_f64() * 1e3;
-                drop(out);
-                (ms, host)
-            })
-            .unzip()
+    let (thread, process) = (libc::CLOCK_THREAD_CPUTIME_ID, libc::CLOCK_PROCESS_CPUTIME_ID);
+    let mut timed = || -> [Vec<f64>; 4] {
+        let mut samples: [Vec<f64>; 4] = Default::default();
+        for _ in 0..repeats {
+            let (t, thread0, process0) = (Instant::now(), cpu_ms(thread), cpu_ms(process));
+            let out = f();
+            let (host, host_cpu) = (t.elapsed().as_secs_f64() * 1e3, cpu_ms(thread) - thread0);
+            let _ = B::sync(device);
+            let (ms, cpu) = (t.elapsed().as_secs_f64() * 1e3, cpu_ms(process) - process0);
+            drop(out);
+            for (s, v) in samples.iter_mut().zip([ms, host, host_cpu, cpu]) {
+                s.push(v);
+            }
+        }
+        samples
     };
-    let (ms, host_ms) = match profile {
+    let samples = match profile {
         Some((profiler, name)) => profiler.profile(name, timed)?,
         None => timed(),
     };
-    let ([ms], [host_ms]) = (quantiles(ms, [0.5]), quantiles(host_ms, [0.5]));
-    Ok(Timing { ms, host_ms })
+    let [ms, host_ms, host_cpu_ms, cpu_ms] = samples.map(|s| quantiles(s, [0.5])[0]);
+    Ok(Timing { ms, host_ms, host_cpu_ms, cpu_ms })
 }
 
 pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
@@ -108,13 +128,13 @@ pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
         println!("{}", serde_json::to_string_pretty(&rows)?);
     } else {
         println!(
-            "| preset | device | conv | compute | norm | attention | split-k (conv / dense) | what | batch | median ms | host ms | TFLOP/s |"
+            "| preset | device | conv | compute | norm | attention | split-k (conv / dense) | what | batch | median ms | host ms | host CPU ms | CPU ms | TFLOP/s |"
         );
-        println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+        println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
         for r in &rows {
             let tf = r.tflops.map_or("-".into(), |t| format!("{t:.3}"));
             println!(
-                "| {} | {} | {:?} | {:?} | {:?} | {:?} | {} / {} | {} | {} | {:.2} | {:.2} | {tf} |",
+                "| {} | {} | {:?} | {:?} | {:?} | {:?} | {} / {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {tf} |",
                 r.preset,
                 r.device,
                 r.kernels.conv,
@@ -126,7 +146,9 @@ pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
                 r.what,
                 r.batch,
                 r.timing.ms,
-                r.timing.host_ms
+                r.timing.host_ms,
+                r.timing.host_cpu_ms,
+                r.timing.cpu_ms
             );
         }
     }
