@@ -173,3 +173,37 @@ pub fn run_ops(args: BenchOpsArgs) -> Result<ExitCode> {
     }
     Ok(ExitCode::SUCCESS)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::backend::Cpu;
+
+    /// The host part's CPU time is the calling thread's: near the wall time for a thread that
+    /// computes, near zero for one that sleeps, while a second thread computing meanwhile
+    /// counts towards the process's. (Loose bounds: other tests share the two cores.)
+    #[test]
+    fn host_cpu_time_tells_a_busy_thread_from_a_waiting_one() {
+        let device = Default::default();
+        let spin = |ms: u64| {
+            let t = Instant::now();
+            let mut x = 0u64;
+            while t.elapsed().as_millis() < ms as u128 {
+                x = std::hint::black_box(x.wrapping_add(1));
+            }
+        };
+        let busy = time::<Cpu, _>(&device, 3, || spin(30));
+        assert!(busy.host_cpu_ms > 0.3 * busy.host_ms, "a computing thread: {busy:?}");
+        let waiting = time::<Cpu, _>(&device, 3, || {
+            std::thread::scope(|s| {
+                s.spawn(|| spin(30));
+            })
+        });
+        assert!(waiting.host_ms >= 29.0, "{waiting:?}");
+        assert!(waiting.host_cpu_ms < 0.1 * waiting.host_ms, "a thread that waits: {waiting:?}");
+        assert!(
+            waiting.cpu_ms > 0.3 * waiting.host_ms,
+            "the other thread's time is the process's: {waiting:?}"
+        );
+    }
+}

@@ -91,7 +91,14 @@ impl OnAutodiff for ModelBench {
                 let _ = sim.denoise(noisy.clone(), context.clone(), &vec![500; b], tokens.clone());
             })?;
             rows.push(row("denoise", b, timing, Some(cfg.unet.flops(b)), self.kernels));
-            tracing::info!(batch = b, ms = timing.ms, host_ms = timing.host_ms, host_cpu_ms = timing.host_cpu_ms, cpu_ms = timing.cpu_ms, "denoising step");
+            tracing::info!(
+                batch = b,
+                ms = timing.ms,
+                host_ms = timing.host_ms,
+                host_cpu_ms = timing.host_cpu_ms,
+                cpu_ms = timing.cpu_ms,
+                "denoising step"
+            );
         }
         // One clip, end to end through the model (encoders, fusion, sampling), batch 1.
         let batch = Batch::<Inner<AB>>::random(&cfg, 1, &device);
@@ -109,7 +116,14 @@ impl OnAutodiff for ModelBench {
                 Some(cfg.unet.flops(1) * steps as u64),
                 self.kernels,
             ));
-            tracing::info!(steps, ms = timing.ms, host_ms = timing.host_ms, host_cpu_ms = timing.host_cpu_ms, cpu_ms = timing.cpu_ms, "clip");
+            tracing::info!(
+                steps,
+                ms = timing.ms,
+                host_ms = timing.host_ms,
+                host_cpu_ms = timing.host_cpu_ms,
+                cpu_ms = timing.cpu_ms,
+                "clip"
+            );
         }
         drop(sim);
         if self.train_batch > 0 {
