@@ -158,5 +158,5 @@ for f in sorted(pathlib.Path(sys.argv[1]).glob("*.json")):
     except Exception as e: print(f.name, "unparsed", e); continue
     for r in rows:
         if "op" in r: print(f"{f.stem:12} {r['op']:10} {r['shape']:24} {r['variant']:18} {r['ms']:9.3f} ms {r['tflops']:8.2f}")
-        elif "ms" in r: print(f"{f.stem:28} {r.get('what',''):12} b{r.get('batch','')}  {r['ms']:9.2f} ms  (host {r.get('host_ms', float('nan')):9.2f})  {r.get('tflops') or 0:7.2f} TFLOP/s  {r.get('impl', r.get('conv',''))} {r.get('compute','')}")
+        elif "ms" in r: print(f"{f.stem:28} {r.get('what',''):12} b{r.get('batch','')}  {r['ms']:9.2f} ms  (host {r.get('host_ms', float('nan')):9.2f}, its CPU {r.get('host_cpu_ms', float('nan')):9.2f})  {r.get('tflops') or 0:7.2f} TFLOP/s  {r.get('impl', r.get('conv',''))} {r.get('compute','')}")
 PY
