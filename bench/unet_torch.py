@@ -207,22 +207,24 @@ class UNet3d(nn.Module):
 
 
 def bench(fn, repeats):
-    """Median milliseconds of a call on the GPU, and of the host's part: the time until the call
-    returns, before the sync (the counterpart of `host_ms` in `mmsim bench model`)."""
+    """Median milliseconds of a call on the GPU; of the host's part, the time until the call
+    returns, before the sync; and of the calling thread's CPU time over that part (the
+    counterparts of `host_ms` and `host_cpu_ms` in `mmsim bench model`)."""
     fn()
     torch.cuda.synchronize()
-    times, host = [], []
+    times, host, host_cpu = [], [], []
     for _ in range(repeats):
         start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         start.record()
         fn()
         end.record()
         host.append((time.perf_counter() - t0) * 1e3)
+        host_cpu.append((time.thread_time() - c0) * 1e3)
         torch.cuda.synchronize()
         times.append(start.elapsed_time(end))
     mid = lambda v: sorted(v)[len(v) // 2]  # as mmsim's median
-    return mid(times), mid(host)
+    return mid(times), mid(host), mid(host_cpu)
 
 
 def main():
@@ -255,9 +257,9 @@ def main():
                 torch.full((b,), 500.0, device=dev), torch.randn(b, f, k, d, device=dev, generator=g))
 
     def emit(what, batch, timing, flops_mult):
-        ms, host_ms = timing
+        ms, host_ms, host_cpu_ms = timing
         tf = a.flops * flops_mult / (ms / 1e3) / 1e12 if a.flops else None
-        print(json.dumps({"preset": preset["preset"], "device": torch.cuda.get_device_name(), "what": what, "impl": label, "batch": batch, "ms": ms, "host_ms": host_ms, "tflops": tf}), flush=True)
+        print(json.dumps({"preset": preset["preset"], "device": torch.cuda.get_device_name(), "what": what, "impl": label, "batch": batch, "ms": ms, "host_ms": host_ms, "host_cpu_ms": host_cpu_ms, "tflops": tf}), flush=True)
 
     if a.profile:
         # The counterpart of CubeCL's per-kernel summary (`PROFILE=1 scripts/gpu-bench.sh profile-b1`).
