@@ -327,6 +327,26 @@ fn slow_mmsim(s: &Scratch, secs: f64) -> String {
     format!("binary = \"{}\"", path.display())
 }
 
+/// A service asked to stop while it waits for its consumers to start (the start-up handshake)
+/// exits as on any stop, rather than being killed at the end of the stop ladder.
+#[test]
+fn a_service_stopped_during_its_handshake_exits_cleanly() {
+    let s = Scratch::new();
+    // The source's consumer, the relay, starts 30 s late: the source waits in its handshake.
+    let text = chain(1000, 10, "never").replace(
+        "name = \"relay\"\nkind = \"relay\"",
+        &format!("name = \"relay\"\nkind = \"relay\"\n{}", slow_mmsim(&s, 30.0)),
+    );
+    let mut up = s.up(&s.write("pipeline.toml", &text), &[]);
+    s.wait_state(Duration::from_secs(30), |st| pid_of(st, "source").is_some());
+    // (Time to open its ports; a stop before that reaches it as the ladder's SIGTERM.)
+    std::thread::sleep(Duration::from_secs(1));
+    signal(up.id() as i32, Signal::SIGINT);
+    wait_child(&mut up, Duration::from_secs(30), || s.up_log());
+    let state = s.state().unwrap();
+    assert_eq!(service(&state, "source")["last_exit"], "exit 0", "{}", s.up_log());
+}
+
 #[test]
 fn a_stop_during_a_swap_cancels_it_and_the_service_stays_stopped() {
     let s = Scratch::new();

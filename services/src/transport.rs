@@ -300,12 +300,17 @@ impl<T: Element> TensorPublisher<T> {
         self.topic.pubsub.dynamic_config().number_of_subscribers()
     }
 
-    /// Announces this publisher until every planned consumer has attached, or `timeout` passes.
-    /// Returns the slots of the planned consumers that did not answer.
-    pub fn wait_for_consumers(&self, timeout: Duration) -> Result<Vec<usize>, TransportError> {
+    /// Announces this publisher until every planned consumer has attached, `timeout` passes, or
+    /// `give_up` (asked every 20 ms) says to stop waiting. Returns the slots of the planned
+    /// consumers that did not answer.
+    pub fn wait_for_consumers(
+        &self,
+        timeout: Duration,
+        give_up: &mut dyn FnMut() -> bool,
+    ) -> Result<Vec<usize>, TransportError> {
         let mut acked = vec![false; self.consumers];
         let start = Instant::now();
-        while acked.iter().any(|a| !a) && start.elapsed() < timeout {
+        while acked.iter().any(|a| !a) && start.elapsed() < timeout && !give_up() {
             self.port.update_connections().map_err(|e| self.io(format!("{e:?}")))?;
             self.notifier
                 .notify_with_custom_event_id(EventId::new(EVENT_HELLO))
@@ -652,11 +657,15 @@ impl AnyPublisher {
         })
     }
 
-    pub fn wait_for_consumers(&self, timeout: Duration) -> Result<Vec<usize>, TransportError> {
+    pub fn wait_for_consumers(
+        &self,
+        timeout: Duration,
+        give_up: &mut dyn FnMut() -> bool,
+    ) -> Result<Vec<usize>, TransportError> {
         match self {
-            Self::U8(p) => p.wait_for_consumers(timeout),
-            Self::I32(p) => p.wait_for_consumers(timeout),
-            Self::F32(p) => p.wait_for_consumers(timeout),
+            Self::U8(p) => p.wait_for_consumers(timeout, give_up),
+            Self::I32(p) => p.wait_for_consumers(timeout, give_up),
+            Self::F32(p) => p.wait_for_consumers(timeout, give_up),
         }
     }
 
@@ -726,7 +735,7 @@ mod tests {
         });
         let n = node(&run, "pub");
         let mut publisher = TensorPublisher::<f32>::open(&n, &s, Duration::from_secs(1)).unwrap();
-        assert!(publisher.wait_for_consumers(Duration::from_secs(10)).unwrap().is_empty());
+        assert!(publisher.wait_for_consumers(Duration::from_secs(10), &mut || false).unwrap().is_empty());
         let mut h = TensorHeader::new(42, DType::F32, &[3, 4]);
         h.modality_mask = 0b101;
         publisher.publish(h, &data).unwrap();

@@ -209,7 +209,7 @@ fn measure(
     listener: &UnixListener,
     args: &BenchTransportArgs,
 ) -> Result<Vec<Row>> {
-    let missing = publisher.wait_for_consumers(Duration::from_secs(30))?;
+    let missing = publisher.wait_for_consumers(Duration::from_secs(30), &mut || false)?;
     if !missing.is_empty() {
         bail!("the benchmark peer did not attach");
     }

@@ -59,7 +59,7 @@ impl OnBackend for Job<'_> {
         let _ = handler.encode(vec![0.0; t * m.frame_dim()], t);
         let (inputs, mut outputs) = ctx.ports()?;
         ctx.mark_ready()?;
-        outputs.handshake()?;
+        outputs.handshake(&inputs, &ctx.node)?;
         serve(&inputs, &mut outputs, &mut handler)
     }
 }

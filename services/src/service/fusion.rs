@@ -104,7 +104,7 @@ impl OnBackend for Job<'_> {
             .index_of_kind(TopicKind::VideoContext)
             .ok_or_else(|| ServiceError::Failed("fusion needs `video/context` as an input".into()))?;
         ctx.mark_ready()?;
-        outputs.handshake()?;
+        outputs.handshake(&inputs, &ctx.node)?;
         serve(&inputs, &mut outputs, &mut service)
     }
 }

@@ -146,7 +146,7 @@ fn replay(ctx: &Context, path: &std::path::Path) -> Result<(), ServiceError> {
     let records = crate::record::read_tensors(path).map_err(|e| ServiceError::Failed(e.to_string()))?;
     let (inputs, mut outputs) = ctx.ports()?;
     ctx.mark_ready()?;
-    outputs.handshake()?;
+    outputs.handshake(&inputs, &ctx.node)?;
     let mut report = IngestReport::default();
     let start = Instant::now();
     let t0 = records.first().map_or(0, |r| r.log_time);
@@ -226,7 +226,7 @@ pub fn run(ctx: &Context) -> Result<(), ServiceError> {
         }
     }
     ctx.mark_ready()?;
-    outputs.handshake()?;
+    outputs.handshake(&inputs, &ctx.node)?;
     let g = ds.geometry;
     let (mut progress, mut report) = open_progress(ctx)?;
     let done: BTreeSet<u64> = report.clips.iter().copied().collect();

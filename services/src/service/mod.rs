@@ -13,7 +13,7 @@ pub mod sampler;
 pub mod scorer;
 pub mod waiting;
 
-use std::cell::RefCell;
+use std::cell::{Cell, RefCell};
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
@@ -164,7 +164,7 @@ impl Context {
             .create()
             .map_err(|e| ServiceError::Iceoryx(format!("control listener: {e:?}")))?;
         let stats = TensorPublisher::<u8>::open(&self.node, self.spec(topic::STATS)?, self.stall_timeout())?;
-        let inputs = Inputs { subs, control, stats: RefCell::new(Vec::new()) };
+        let inputs = Inputs { subs, control, stopping: Cell::new(false), stats: RefCell::new(Vec::new()) };
         let outputs = Outputs {
             pubs,
             stats,
@@ -192,6 +192,8 @@ const WINDOW: usize = 512;
 pub struct Inputs {
     pub subs: Vec<AnySubscriber>,
     control: Listener<Ipc>,
+    /// A stop already received (the handshake's), which a later check must still see.
+    stopping: Cell<bool>,
     stats: RefCell<Vec<InputStats>>,
 }
 
@@ -199,8 +201,9 @@ impl Inputs {
     /// Whether the supervisor has asked this service to stop (non-blocking), for services that
     /// loop on their own rather than in [`serve`].
     pub fn stop_requested(&self) -> bool {
-        let mut stop = false;
+        let mut stop = self.stopping.get();
         let _ = self.control.try_wait(|ev| stop |= ev.id.as_value() == EVENT_STOP);
+        self.stopping.set(stop);
         stop
     }
 
@@ -312,10 +315,23 @@ impl Outputs {
         self.pubs.iter().position(|p| p.topic() == topic)
     }
 
-    /// Waits (bounded) until the planned consumers of every output have attached.
-    pub fn handshake(&self) -> Result<(), ServiceError> {
+    /// Waits (bounded) until the planned consumers of every output have attached, or until the
+    /// service is asked to stop (the stop event, SIGINT or SIGTERM), which `inputs` then keeps for
+    /// the loop after the handshake to answer: a service stopped while its consumers start
+    /// exits as on any stop, not killed at the end of the supervisor's stop ladder.
+    pub fn handshake(&self, inputs: &Inputs, node: &Node<Ipc>) -> Result<(), ServiceError> {
+        let mut stop = || {
+            if node.wait(Duration::ZERO).is_err() {
+                inputs.stopping.set(true);
+            }
+            inputs.stop_requested()
+        };
         for p in &self.pubs {
-            let missing = p.wait_for_consumers(HANDSHAKE_TIMEOUT)?;
+            let missing = p.wait_for_consumers(HANDSHAKE_TIMEOUT, &mut stop)?;
+            if inputs.stopping.get() {
+                tracing::info!(topic = p.topic(), "asked to stop during the start-up handshake");
+                return Ok(());
+            }
             if !missing.is_empty() {
                 tracing::warn!(
                     topic = p.topic(),
@@ -442,6 +458,9 @@ pub fn serve(inputs: &Inputs, outputs: &mut Outputs, handler: &mut impl Handler)
         if handler.on_input(inputs, outputs, i)? == Flow::Stop {
             return finish(handler, outputs);
         }
+    }
+    if inputs.stopping.get() {
+        return finish(handler, outputs);
     }
     loop {
         // The statistics tick is kept here, not as a WaitSet interval: a WaitSet reports

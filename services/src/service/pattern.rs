@@ -54,7 +54,7 @@ fn send_pattern<T: Pattern>(
 pub fn run_source(ctx: &Context) -> Result<(), ServiceError> {
     let (inputs, mut outputs) = ctx.ports()?;
     ctx.mark_ready()?;
-    outputs.handshake()?;
+    outputs.handshake(&inputs, &ctx.node)?;
     let cfg = &ctx.config;
     let interval = Duration::from_millis(cfg.interval_ms);
     let start = Instant::now();
@@ -97,7 +97,7 @@ pub fn run_source(ctx: &Context) -> Result<(), ServiceError> {
 /// `relay`: forwards every message of input `i` to output `i`, header included.
 pub fn run_relay(ctx: &Context) -> Result<(), ServiceError> {
     let (inputs, mut outputs) = ctx.ports()?;
-    outputs.handshake()?;
+    outputs.handshake(&inputs, &ctx.node)?;
     ctx.mark_ready()?;
     let mut relay = Relay { ended: vec![false; inputs.subs.len()] };
     serve(&inputs, &mut outputs, &mut relay)

@@ -127,7 +127,7 @@ impl OnBackend for Job<'_> {
         };
         let mut s = Sampler { model, queue, output_ended: false };
         ctx.mark_ready()?;
-        outputs.handshake()?;
+        outputs.handshake(&inputs, &ctx.node)?;
         serve(&inputs, &mut outputs, &mut s)
     }
 }

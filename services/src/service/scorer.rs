@@ -157,7 +157,7 @@ pub fn run(ctx: &Context) -> Result<(), ServiceError> {
         perceptual,
     };
     ctx.mark_ready()?;
-    outputs.handshake()?;
+    outputs.handshake(&inputs, &ctx.node)?;
     serve(&inputs, &mut outputs, &mut scorer)?;
     scorer.finish(&mut outputs)
 }
