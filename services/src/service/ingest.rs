@@ -155,7 +155,7 @@ fn replay(ctx: &Context, path: &std::path::Path) -> Result<(), ServiceError> {
         if r.header.is_end_of_stream() {
             continue;
         }
-        if inputs.stop_requested() || ctx.node.wait(Duration::ZERO).is_err() {
+        if inputs.stop_or_signal(&ctx.node) {
             break;
         }
         if let Rate::Multiple(x) = ctx.config.rate {
@@ -253,7 +253,7 @@ pub fn run(ctx: &Context) -> Result<(), ServiceError> {
         // Sleeps until `due`; false when the process is told to end.
         let wait_until = |due: Instant| ctx.node.wait(due.saturating_duration_since(Instant::now())).is_ok();
         for (k, &i) in todo.iter().enumerate() {
-            if inputs.stop_requested() || ctx.node.wait(Duration::ZERO).is_err() {
+            if inputs.stop_or_signal(&ctx.node) {
                 break 'passes;
             }
             let due = if !interval.is_zero() {

@@ -207,6 +207,15 @@ impl Inputs {
         stop
     }
 
+    /// [`Inputs::stop_requested`], or SIGINT or SIGTERM received. The node's check consumes the
+    /// signal, so it is kept as a stop for the checks after this one.
+    pub fn stop_or_signal(&self, node: &Node<Ipc>) -> bool {
+        if node.wait(Duration::ZERO).is_err() {
+            self.stopping.set(true);
+        }
+        self.stop_requested()
+    }
+
     /// Index of the input subscribed to `topic`.
     pub fn index_of(&self, topic: &str) -> Option<usize> {
         self.subs.iter().position(|s| s.topic() == topic)
@@ -320,14 +329,8 @@ impl Outputs {
     /// the loop after the handshake to answer: a service stopped while its consumers start
     /// exits as on any stop, not killed at the end of the supervisor's stop ladder.
     pub fn handshake(&self, inputs: &Inputs, node: &Node<Ipc>) -> Result<(), ServiceError> {
-        let mut stop = || {
-            if node.wait(Duration::ZERO).is_err() {
-                inputs.stopping.set(true);
-            }
-            inputs.stop_requested()
-        };
         for p in &self.pubs {
-            let missing = p.wait_for_consumers(HANDSHAKE_TIMEOUT, &mut stop)?;
+            let missing = p.wait_for_consumers(HANDSHAKE_TIMEOUT, &mut || inputs.stop_or_signal(node))?;
             if inputs.stopping.get() {
                 tracing::info!(topic = p.topic(), "asked to stop during the start-up handshake");
                 return Ok(());
