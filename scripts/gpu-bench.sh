@@ -121,12 +121,13 @@ for what in "$@"; do
       step burn-small ${LIMIT:-60} $B bench ops --device cuda --json --repeats 10 --only small
       step torch-ops 90 python3 bench/ops_torch.py --repeats 10 ;;
     reduces) # the small-kernel rows, and the batch-1 clip with each group-norm mode of NORMS=, for
-      # each fused-reduction routine of REDUCES= (the patched burn-cubecl-fusion reads
-      # MMSIM_REDUCE; `unset` is burn's own choice, which runs a broadcasted block's unfused)
-      for red in ${REDUCES:-unset fused_unit fused_plane fused_cube auto}; do
-        r=(env MMSIM_REDUCE=$red); [[ $red == unset ]] && r=(env -u MMSIM_REDUCE)
+      # each reduction routine of REDUCES= (the patched burn-cubecl-fusion reads MMSIM_REDUCE;
+      # `auto`, by the shape, is the default, `burn` burn's own choice, which runs a broadcasted
+      # block's unfused)
+      for red in ${REDUCES:-auto burn fused_unit fused_plane fused_cube}; do
+        r=(env MMSIM_REDUCE=$red)
         step $red-small ${LIMIT:-60} "${r[@]}" $B bench ops --device cuda --json --repeats 10 --only small
-        for norm in ${NORMS:-reduce rows}; do
+        for norm in ${NORMS:-rows matmul}; do
           step $red-$norm-paper-b1 ${LIMIT:-60} "${r[@]}" $B bench model --preset paper --device cuda --json --batch 1 --clip-steps 20 --train-batch 0 --repeats 3 --norm $norm
         done
       done ;;
@@ -135,7 +136,8 @@ for what in "$@"; do
       # attention farther from the naive one than its precision allows is not picked)
       python3 bench/pick_kernels.py "$W" > $W/pick.env; cat $W/pick.env; set -a; source $W/pick.env; set +a ;;
     torch-profile) step torch-paper-profile 60 python3 bench/unet_torch.py model/presets/paper.json --profile ;;
-    torch-train) step torch-paper-train 120 python3 bench/unet_torch.py model/presets/paper.json --flops "$FLOPS" --batch 1 --clip-steps 0 --train-batch 18 --repeats 6 ;;
+    torch-train) # TB= the batch (18; an H100 holds 8)
+      step torch-paper-train 120 python3 bench/unet_torch.py model/presets/paper.json --flops "$FLOPS" --batch 1 --clip-steps 0 --train-batch ${TB:-18} --repeats 6 ;;
     torch-quick) step torch-paper-quick 70 python3 bench/unet_torch.py model/presets/paper.json --flops "$FLOPS" --clip-steps 20 --train-batch 0 --repeats 5 ;;
     tests-quick) step model-tests 60 $G/model-tests --test-threads 1 bf16_compute_on_cuda ;;
     native) step burn-paper-native-bf16 200 $B bench model --preset paper --device cuda --json --conv native --compute bf16 --batch 1,16 --clip-steps 20 --train-batch 0 --repeats 5 ;;

@@ -61,12 +61,9 @@ pub enum NormMode {
     /// Products with a ones vector: ten times faster than the reductions on the CPU backend.
     #[default]
     Matmul,
-    /// The backend's reductions, long rows folded first ([`row_sum`]): on the GPU an f32
-    /// product would run in TF32.
-    Reduce,
-    /// The backend's reductions over whole rows, two a group norm instead of four, for a
-    /// reduction routine that spreads one row over many threads (the GPU build with
-    /// `MMSIM_REDUCE` set, docs/GPU.md).
+    /// The backend's reductions over whole rows, one each for the mean and the mean square: on
+    /// the GPU an f32 product would run in TF32, and the GPU build's reduction routine spreads
+    /// a long row over many threads (docs/GPU.md).
     Rows,
 }
 
@@ -480,10 +477,6 @@ impl<B: Backend> GroupNorm<B> {
                 let ones = Tensor::<B, 2>::ones([len, 1], &g.device()).div_scalar(len as f32);
                 (g.clone().matmul(ones.clone()), g.clone().square().matmul(ones))
             }
-            NormMode::Reduce => {
-                let mean = |t: Tensor<B, 2>| row_sum(t).div_scalar(len as f32);
-                (mean(g.clone()), mean(g.clone().square()))
-            }
             NormMode::Rows => (g.clone().mean_dim(1), g.clone().square().mean_dim(1)),
         };
         let var = (mean_square - mean.clone().square()).clamp_min(0.0);
@@ -493,24 +486,6 @@ impl<B: Backend> GroupNorm<B> {
         shape[1] = c;
         y.reshape(dims) * per_channel(self.gamma.val(), shape, 1) + per_channel(self.beta.val(), shape, 1)
     }
-}
-
-/// The sums of the rows of `[R, L]`, `[R, 1]`. Without autotune burn-cubecl reduces each output
-/// in one GPU thread, so a group norm's few long rows (256 rows of 16,384 at the paper model's
-/// 64x64 level) ran on 256 threads, 0.5 ms a reduction. Long rows are folded first: `[R, L/k, k]`
-/// summed over the middle axis is `R·k` threads, adjacent ones reading adjacent elements.
-fn row_sum<B: Backend>(x: Tensor<B, 2>) -> Tensor<B, 2> {
-    const THREADS: usize = 1 << 16;
-    const RUN: usize = 16;
-    let [rows, len] = x.dims();
-    let mut k = 1;
-    while rows * k * 2 <= THREADS && len.is_multiple_of(2 * k) && len / (2 * k) >= RUN {
-        k *= 2;
-    }
-    if k == 1 {
-        return x.sum_dim(1);
-    }
-    row_sum(x.reshape([rows, len / k, k]).sum_dim(1).reshape([rows, k]))
 }
 
 /// A per-channel vector shaped to broadcast over a tensor of `shape`, whose axis `axis` holds
@@ -671,13 +646,13 @@ mod tests {
     #[test]
     fn group_norm_matches_burns() {
         let device = Default::default();
-        // Short groups, and long ones that the reductions fold (4 rows of 16,384, then of 512).
+        // Short groups, and long ones (4 rows of 16,384).
         for (dims, groups) in [([2, 6, 3, 5], 3), ([2, 8, 64, 64], 2)] {
             let x = Tensor::<TestBackend, 4>::random(dims, Distribution::Normal(1.0, 2.0), &device);
             let c = dims[1];
             let burns =
                 burn::nn::GroupNormConfig::new(groups, c).init::<TestBackend>(&device).forward(x.clone());
-            for mode in [NormMode::Matmul, NormMode::Reduce, NormMode::Rows] {
+            for mode in [NormMode::Matmul, NormMode::Rows] {
                 let ours =
                     GroupNorm::<TestBackend>::new(groups, c, &device).with_mode(mode).forward(x.clone());
                 let err = (ours - burns.clone()).abs().max().into_scalar();
@@ -762,20 +737,6 @@ mod tests {
         compare("dense bias", bias.into_data().to_vec().unwrap(), rows_sum.into_data().to_vec().unwrap());
         let plain = split.valid().forward(xd.clone());
         compare("dense output", y.inner().into_data().to_vec().unwrap(), plain.into_data().to_vec().unwrap());
-    }
-
-    #[test]
-    fn folded_row_sums_are_the_row_sums() {
-        let device = Default::default();
-        let x = Tensor::<TestBackend, 2>::random([3, 3 * 4096], Distribution::Normal(0.5, 1.0), &device);
-        let err = (row_sum(x.clone()) - x.clone().sum_dim(1)).abs().max().into_scalar();
-        assert!(err < 1e-2, "{err}");
-        let odd = Tensor::<TestBackend, 2>::random([2, 999], Distribution::Default, &device);
-        assert_eq!(
-            row_sum(odd.clone()).into_data(),
-            odd.sum_dim(1).into_data(),
-            "odd rows are summed directly"
-        );
     }
 
     #[test]

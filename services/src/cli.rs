@@ -529,7 +529,7 @@ pub struct BenchModelArgs {
     /// `f32` or `bf16` matrix work (default: the device's fast choice)
     #[arg(long)]
     pub compute: Option<String>,
-    /// `matmul`, `reduce` (folded rows) or `rows` group-norm sums (default: the device's fast choice)
+    /// `matmul` or `rows` group-norm sums (default: the device's fast choice)
     #[arg(long)]
     pub norm: Option<String>,
     /// `module` (burn's `module::attention`) or `naive` (two products and a softmax) attention

@@ -100,7 +100,7 @@ pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
     }
     let conv = parse(&args.conv, "`--conv` takes native or gemm")?;
     let compute = parse(&args.compute, "`--compute` takes f32 or bf16")?;
-    let norm = parse(&args.norm, "`--norm` takes matmul, reduce or rows")?;
+    let norm = parse(&args.norm, "`--norm` takes matmul or rows")?;
     let attention = parse(&args.attention, "`--attention` takes module or naive")?;
     // A flag given applies to every row; the rest are each phase's defaults.
     let pick = |d: Kernels| Kernels {

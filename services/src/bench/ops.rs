@@ -233,14 +233,14 @@ impl OnAutodiff for BackwardBench {
             let bytes = 2.0 * (bn * ch * px * px * 4) as f64;
             let kernels = Kernels { conv: ConvMode::Gemm, compute: Compute::Bf16, ..Default::default() };
             let conv = Conv2d::new(ch, ch, 3, 1, &device).with_kernels(kernels);
-            let norm = GroupNorm::new(32, ch, &device).with_mode(NormMode::Reduce);
+            let norm = GroupNorm::new(32, ch, &device).with_mode(NormMode::Rows);
             let ms = forward_backward(&device, r, &x, |x| conv.forward(x));
             push("conv3x3", shape.clone(), "Gemm Bf16", flops, ms);
             let split = conv.clone().with_kernels(Kernels { split_k: SPLIT_K, ..kernels });
             let ms = forward_backward(&device, r, &x, |x| split.forward(x));
             push("conv3x3", shape.clone(), &format!("Gemm Bf16 split-k {SPLIT_K}"), flops, ms);
             let ms = forward_backward(&device, r, &x, |x| norm.forward(x));
-            push("group norm", shape.clone(), "Reduce f32 (TB/s)", bytes, ms);
+            push("group norm", shape.clone(), "Rows f32 (TB/s)", bytes, ms);
             let ms = forward_backward(&device, r, &x, burn::tensor::activation::silu);
             push("silu", shape.clone(), "f32 (TB/s)", bytes, ms);
             let ms = forward_backward(&device, r, &x, |x| {
@@ -288,7 +288,7 @@ fn attention_name(mode: AttentionMode) -> &'static str {
 fn group_norm_rows<B: Backend>(x: Tensor<B, 4>, device: &B::Device, repeats: usize) -> Vec<Row> {
     let [n, c, h, w] = x.dims();
     let bytes = 2.0 * (n * c * h * w * 4) as f64;
-    [NormMode::Matmul, NormMode::Reduce, NormMode::Rows]
+    [NormMode::Matmul, NormMode::Rows]
         .into_iter()
         .map(|mode| {
             let norm = GroupNorm::new(32, c, device).with_mode(mode);
