@@ -7,12 +7,15 @@ cd "$(dirname "$0")/.."
 # cudarc picks its CUDA API version at build time; the GPU machine's driver speaks CUDA 13.
 export CUDARC_CUDA_VERSION="${CUDARC_CUDA_VERSION:-13000}"
 FEATURES="${FEATURES:-cuda,host-profile}"
-# Four of burn's and CubeCL's crates patched (scripts/patches/), for a build without autotune:
+# Five of burn's and CubeCL's crates patched (scripts/patches/), for a build without autotune:
 # burn-cubecl-fusion takes the fused matrix products' kernel from MMSIM_FUSED_MATMUL and the
-# fused reductions' routine from MMSIM_REDUCE (burn-cubecl the unfused ones' too), and burn-cubecl the attention kernel from
-# MMSIM_ATTENTION, so that the candidates autotune would time can be compared on the GPU
-# (docs/GPU.md). burn-cubecl runs the matrix products through cuBLAS (MMSIM_MATMUL), unfused,
-# from CubeCL's server thread (cubecl-runtime's submit_on_server, cubecl-cuda's run_external).
+# fused reductions' routine from MMSIM_REDUCE (burn-cubecl the unfused ones' too), and
+# burn-cubecl the attention kernel from MMSIM_ATTENTION, so that the candidates autotune would
+# time can be compared on the GPU (docs/GPU.md). burn-cubecl runs the matrix products through
+# cuBLAS (MMSIM_MATMUL), unfused, from CubeCL's server thread (cubecl-runtime's
+# submit_on_server, cubecl-cuda's run_external). burn-autodiff merges graphs into the largest
+# (union by size), where it picked one in hash order and copied the forward pass's graph again
+# and again.
 # The patched sources go in through `--config`, which rewrites Cargo.lock's entries for them:
 # the lock is restored on exit, so do not commit Cargo.lock while this runs.
 cargo fetch --locked --target x86_64-unknown-linux-gnu
@@ -33,6 +36,7 @@ patched() { # crate, version, patch files in order: the crate's own .crate sourc
   fi
   PATCH+=(--config "patch.crates-io.$crate.path='$dir'")
 }
+patched burn-autodiff 0.21.0 burn-autodiff-merge-by-size.patch
 patched burn-cubecl-fusion 0.21.0 burn-cubecl-fusion-matmul-selector.patch burn-cubecl-fusion-matmul-route.patch burn-cubecl-fusion-reduce-selector.patch
 patched burn-cubecl 0.21.0 burn-cubecl-attention-selector.patch burn-cubecl-cublas-matmul.patch burn-cubecl-flash-attention-f16.patch burn-cubecl-reduce-routine.patch
 patched cubecl-cuda 0.10.0 cubecl-cuda-run-external.patch
