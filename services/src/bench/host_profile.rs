@@ -3,9 +3,10 @@
 //! denoising step returns about when the device finishes it (`host_ms` near `ms`): the profile
 //! says whether the host spends that time issuing work (burn, CubeCL) or waiting in the driver.
 //!
-//! Each profiled row writes `DIR/NAME.svg` (a flame graph) and `DIR/NAME.txt` (samples by
-//! thread and by crate, and the functions holding the most samples). Built only with the `host-profile`
-//! feature (`scripts/build-gpu.sh` has it); without it the flag is refused.
+//! Each profiled row writes `DIR/NAME.svg` (a flame graph) and `DIR/NAME.txt` (each thread's CPU
+//! time as the kernel counted it, the samples by thread and by crate, and the functions holding
+//! the most samples). Built only with the `host-profile` feature (`scripts/build-gpu.sh` has it);
+//! without it the flag is refused.
 
 use std::path::PathBuf;
 
@@ -42,13 +43,15 @@ impl HostProfiler {
             // Unwinding through these from a signal handler can deadlock (pprof-rs's advice).
             .blocklist(&["libc", "libgcc", "pthread", "vdso"])
             .build()?;
+        let threads0 = super::threads::thread_cpu_ns();
         let out = f();
+        let ran = super::threads::cpu_ms_between(&threads0, &super::threads::thread_cpu_ns());
         let report = guard.report().build()?;
         drop(guard);
         let svg = self.dir.join(format!("{name}.svg"));
         report.flamegraph(std::fs::File::create(&svg)?)?;
         let txt = self.dir.join(format!("{name}.txt"));
-        std::fs::write(&txt, summary(name, &report))?;
+        std::fs::write(&txt, summary(name, &report, &ran))?;
         tracing::info!(svg = %svg.display(), txt = %txt.display(), "host profile");
         Ok(out)
     }
@@ -59,10 +62,11 @@ impl HostProfiler {
     }
 }
 
-/// Samples by thread and by crate, then the functions with the most samples of their own
-/// (leaf) and on their stacks (inclusive: counted once per stack).
+/// Each thread's CPU time as the kernel counted it (`ran`), then the samples by thread and by
+/// crate, and the functions with the most samples of their own (leaf) and on their stacks
+/// (inclusive: counted once per stack).
 #[cfg(feature = "host-profile")]
-fn summary(name: &str, report: &pprof::Report) -> String {
+fn summary(name: &str, report: &pprof::Report, ran: &[(u32, String, f64)]) -> String {
     use std::collections::{HashMap, HashSet};
     use std::fmt::Write;
 
@@ -98,13 +102,23 @@ fn summary(name: &str, report: &pprof::Report) -> String {
         report.timing.duration.as_secs_f64(),
         report.timing.frequency
     );
+    // The samples under-count threads that spend their time in libc (malloc, memcpy): pprof-rs
+    // drops a sample taken there. The kernel's accounting does not.
+    let wall_ms = report.timing.duration.as_secs_f64() * 1e3;
+    let _ = writeln!(s, "\n## CPU time by thread (the kernel's accounting, every library counted)");
+    if ran.is_empty() {
+        let _ = writeln!(s, "(not available: no /proc/self/task/*/schedstat)");
+    }
+    for (tid, thread, ms) in ran.iter().filter(|(.., ms)| *ms >= 0.01 * wall_ms) {
+        let _ = writeln!(s, "{ms:10.1} ms  {:5.1} % of the wall time  {thread} ({tid})", 100.0 * ms / wall_ms);
+    }
     let mut section = |title: &str, rows: Vec<(String, isize)>| {
         let _ = writeln!(s, "\n## {title}");
         for (what, n) in rows.into_iter().take(TOP) {
             let _ = writeln!(s, "{:6.1} %  {}", pct(n), shorten(&what));
         }
     };
-    section("by thread", sorted(threads));
+    section("samples by thread", sorted(threads));
     section("by crate (the innermost frame that names one)", sorted(crates));
     section("functions by own samples", sorted(own));
     section("functions by inclusive samples", sorted(inclusive));
@@ -168,6 +182,10 @@ mod tests {
         let spin = inclusive.lines().find(|l| l.ends_with("spin_for_the_profiler")).expect(&txt);
         let share: f64 = spin.split('%').next().unwrap().trim().parse().unwrap();
         assert!(share > 90.0, "{spin}\n{txt}");
+        // The calling thread ran the whole call, by the kernel's count too.
+        let ran = txt.split("## CPU time by thread").nth(1).unwrap().lines().nth(1).expect(&txt);
+        let wall: f64 = ran.split("ms").nth(1).unwrap().trim().split(' ').next().unwrap().parse().unwrap();
+        assert!(wall > 80.0, "{ran}\n{txt}");
         assert!(std::fs::metadata(dir.path().join("spin.svg")).unwrap().len() > 1000);
     }
 

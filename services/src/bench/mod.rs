@@ -4,6 +4,8 @@ pub mod host_profile;
 pub mod model;
 pub mod ops;
 pub mod pipeline;
+#[cfg(any(feature = "host-profile", test))]
+mod threads;
 pub mod transport;
 
 use std::process::ExitCode;
