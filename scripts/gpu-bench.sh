@@ -125,10 +125,9 @@ for what in "$@"; do
       # `auto`, by the shape, is the default, `burn` burn's own choice, which runs a broadcasted
       # block's unfused)
       for red in ${REDUCES:-auto burn fused_unit fused_plane fused_cube}; do
-        r=(env MMSIM_REDUCE=$red)
-        step $red-small ${LIMIT:-60} "${r[@]}" $B bench ops --device cuda --json --repeats 10 --only small
+        step $red-small ${LIMIT:-60} env MMSIM_REDUCE=$red $B bench ops --device cuda --json --repeats 10 --only small
         for norm in ${NORMS:-rows matmul}; do
-          step $red-$norm-paper-b1 ${LIMIT:-60} "${r[@]}" $B bench model --preset paper --device cuda --json --batch 1 --clip-steps 20 --train-batch 0 --repeats 3 --norm $norm
+          step $red-$norm-paper-b1 ${LIMIT:-60} env MMSIM_REDUCE=$red $B bench model --preset paper --device cuda --json --batch 1 --clip-steps 20 --train-batch 0 --repeats 3 --norm $norm
         done
       done ;;
     pick) # the fastest attention and fused-matmul kernels of the `attention` and `products` steps

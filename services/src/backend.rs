@@ -162,7 +162,7 @@ pub fn fast_settings(spec: DeviceSpec) -> Kernels {
         },
         // `module::attention`, which the GPU build runs as cubek's tensor-core flash kernel:
         // 2.9x burn's fallback and 2.4x the naive attention as a single op (H200, 2026-12-21).
-        // Whole-row group norms with the build's `auto` reductions: a batch-1 clip 14 %, a
+        // Whole-row group norms with the build's `auto` reductions: a batch-1 clip 15 %, a
         // batch-16 step 6 % and a training step 10 % faster than the folded rows with burn's
         // reductions (H100, 2026-12-25).
         DeviceSpec::Cuda(_) => Kernels {

@@ -110,7 +110,8 @@ fn summary(name: &str, report: &pprof::Report, ran: &[(u32, String, f64)]) -> St
         let _ = writeln!(s, "(not available: no /proc/self/task/*/schedstat)");
     }
     for (tid, thread, ms) in ran.iter().filter(|(.., ms)| *ms >= 0.01 * wall_ms) {
-        let _ = writeln!(s, "{ms:10.1} ms  {:5.1} % of the wall time  {thread} ({tid})", 100.0 * ms / wall_ms);
+        let _ =
+            writeln!(s, "{ms:10.1} ms  {:5.1} % of the wall time  {thread} ({tid})", 100.0 * ms / wall_ms);
     }
     let mut section = |title: &str, rows: Vec<(String, isize)>| {
         let _ = writeln!(s, "\n## {title}");
@@ -184,7 +185,8 @@ mod tests {
         assert!(share > 90.0, "{spin}\n{txt}");
         // The calling thread ran the whole call, by the kernel's count too.
         let ran = txt.split("## CPU time by thread").nth(1).unwrap().lines().nth(1).expect(&txt);
-        let wall: f64 = ran.split("ms").nth(1).unwrap().trim().split(' ').next().unwrap().parse().unwrap();
+        let until_share = ran.split(" % of the wall time").next().unwrap();
+        let wall: f64 = until_share.split_whitespace().last().unwrap().parse().unwrap();
         assert!(wall > 80.0, "{ran}\n{txt}");
         assert!(std::fs::metadata(dir.path().join("spin.svg")).unwrap().len() > 1000);
     }
