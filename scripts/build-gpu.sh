@@ -12,8 +12,9 @@ FEATURES="${FEATURES:-cuda,host-profile}"
 # fused reductions' routine from MMSIM_REDUCE (burn-cubecl the unfused ones' too), and
 # burn-cubecl the attention kernel from MMSIM_ATTENTION, so that the candidates autotune would
 # time can be compared on the GPU (docs/GPU.md). burn-cubecl runs the matrix products through
-# cuBLAS (MMSIM_MATMUL), unfused, from CubeCL's server thread (cubecl-runtime's
-# submit_on_server, cubecl-cuda's run_external). burn-autodiff merges graphs into the largest
+# cuBLAS (MMSIM_MATMUL), unfused, and the 2D convolutions and their gradients through cuDNN
+# (MMSIM_CONV), from CubeCL's server thread (cubecl-runtime's submit_on_server, cubecl-cuda's
+# run_external). burn-autodiff merges graphs into the largest
 # (union by size), where it picked one in hash order and copied the forward pass's graph again
 # and again.
 # The patched sources go in through `--config`, which rewrites Cargo.lock's entries for them:
@@ -38,7 +39,7 @@ patched() { # crate, version, patch files in order: the crate's own .crate sourc
 }
 patched burn-autodiff 0.21.0 burn-autodiff-merge-by-size.patch
 patched burn-cubecl-fusion 0.21.0 burn-cubecl-fusion-matmul-selector.patch burn-cubecl-fusion-matmul-route.patch burn-cubecl-fusion-reduce-selector.patch
-patched burn-cubecl 0.21.0 burn-cubecl-attention-selector.patch burn-cubecl-cublas-matmul.patch burn-cubecl-flash-attention-f16.patch burn-cubecl-reduce-routine.patch
+patched burn-cubecl 0.21.0 burn-cubecl-attention-selector.patch burn-cubecl-cublas-matmul.patch burn-cubecl-flash-attention-f16.patch burn-cubecl-reduce-routine.patch burn-cubecl-cudnn-conv.patch
 patched cubecl-cuda 0.10.0 cubecl-cuda-run-external.patch
 patched cubecl-runtime 0.10.0 cubecl-runtime-submit-on-server.patch
 cargo build --release -j2 "${PATCH[@]}" --features "$FEATURES" --target-dir target/cuda --bin mmsim

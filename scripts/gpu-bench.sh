@@ -3,7 +3,7 @@
 # reference of the same UNet, same card, one call. Results go to $OUT (JSON lines and logs).
 #   usage: scripts/gpu-bench.sh STEP...   (steps below; each has its own time limit)
 #   env: BUNDLE= another build-gpu.sh archive, TAG= a prefix for its result names, LIMIT=,
-#        EXTRA= more `bench model` flags for paper-b1, profile-b1 and train, CONV= and COMPUTE=
+#        EXTRA= more `bench model` flags for paper-b1, profile-b1 and train, CONV= (unset: the build's default) and COMPUTE=
 #        paper-b1's convolution and precision (f32, sampling's default; bf16 before 2026-12-19),
 #        MB= and TB= the training step's micro-batch and batch (2 and 18),
 #        AUTOTUNE= (CubeCL's autotune level, for a cuda-autotune build), MMSIM_FUSED_MATMUL= the
@@ -11,7 +11,7 @@
 #        MMSIM_ATTENTION= the attention kernel (see `attention`; unset, the 8-plane flash kernel),
 #        ATTENTIONS= those `attention` compares, MMSIM_MATMUL= the matrix products' route for any
 #        step: cuBLAS unset, cublas:F cuBLAS for those of F FLOPs or more, cubek burn's fused
-#        kernels, unfused[:F] cubek unfused, to measure (docs/GPU.md); MMSIM_REDUCE= the
+#        kernels, unfused[:F] cubek unfused, to measure (docs/GPU.md); MMSIM_CONV= the convolutions' route (cuDNN unset, `burn` burn's kernels); MMSIM_REDUCE= the
 #        reductions' routine (see `reduces`), REDUCES= those `reduces` compares, NORMS= its group-norm modes
 #        (`pick` sets the two kernels to the fastest the steps before it measured)
 set -uo pipefail
@@ -49,9 +49,11 @@ config > cubecl.toml
 P=$W/profile-dir; mkdir -p $P && config profile > $P/cubecl.toml
 export LD_LIBRARY_PATH="$G/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
 # cuBLAS: the lent machines have it in /usr/local/cuda (in the loader's cache); PyTorch's wheel
-# carries one too, added in case.
-CUBLAS=$(python3 -c 'import glob, site; print(next(iter(sorted(glob.glob(site.getsitepackages()[0] + "/nvidia/**/libcublas.so.*", recursive=True))), ""))')
-[[ -n "$CUBLAS" ]] && export LD_LIBRARY_PATH="$LD_LIBRARY_PATH:$(dirname "$CUBLAS")" && echo "cuBLAS: $CUBLAS"
+# carries one too, added in case, and cuDNN (the convolutions' route, MMSIM_CONV).
+for lib in cublas cudnn; do
+  L=$(python3 -c 'import glob, site, sys; print(next(iter(sorted(glob.glob(site.getsitepackages()[0] + f"/nvidia/**/lib{sys.argv[1]}.so.*", recursive=True))), ""))' $lib)
+  [[ -n "$L" ]] && export LD_LIBRARY_PATH="$LD_LIBRARY_PATH:$(dirname "$L")" && echo "$lib: $L"
+done
 # services=info logs every measurement as it is made, so a crash keeps the earlier ones.
 export RUST_LOG="${RUST_LOG:-warn,services=info}" PYTHONUNBUFFERED=1
 B=$G/mmsim
@@ -92,11 +94,11 @@ for what in "$@"; do
       mkdir -p "$W/train-run" && cp -r /tmp/runs/paper/loss.csv /tmp/runs/paper/loss.png /tmp/runs/paper/samples "$W/train-run/"; pack ;;
     # Short variants for a call with little device time left.
     paper-quick) step burn-paper-quick 240 $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1,16 --clip-steps 20 --train-batch 0 --repeats 3 ;;
-    paper-b1) step burn-paper-b1 ${LIMIT:-400} $B bench model --preset paper --device cuda --json --conv ${CONV:-gemm} --compute ${COMPUTE:-f32} --batch 1 --clip-steps 20 --train-batch 0 --repeats 3 ${EXTRA:-} ;;
-    paper-b16) step burn-paper-b16 ${LIMIT:-120} $B bench model --preset paper --device cuda --json --conv ${CONV:-gemm} --compute ${COMPUTE:-f32} --batch 16 --clip-steps 0 --train-batch 0 --repeats 5 ${EXTRA:-} ;;
+    paper-b1) step burn-paper-b1 ${LIMIT:-400} $B bench model --preset paper --device cuda --json ${CONV:+--conv $CONV} --compute ${COMPUTE:-f32} --batch 1 --clip-steps 20 --train-batch 0 --repeats 3 ${EXTRA:-} ;;
+    paper-b16) step burn-paper-b16 ${LIMIT:-120} $B bench model --preset paper --device cuda --json ${CONV:+--conv $CONV} --compute ${COMPUTE:-f32} --batch 16 --clip-steps 0 --train-batch 0 --repeats 5 ${EXTRA:-} ;;
     profile-b1|profile-b16) # per-kernel time of a denoising step at batch 1 or 16
       b=${what#profile-b} name=burn-paper-profile; [[ $b == 16 ]] && name+=-b16
-      step $name ${LIMIT:-200} env -C $P $B bench model --preset paper --device cuda --json --conv gemm --compute ${COMPUTE:-f32} --batch $b --clip-steps 0 --train-batch 0 --repeats 2 ${EXTRA:-} ;;
+      step $name ${LIMIT:-200} env -C $P $B bench model --preset paper --device cuda --json ${CONV:+--conv $CONV} --compute ${COMPUTE:-f32} --batch $b --clip-steps 0 --train-batch 0 --repeats 2 ${EXTRA:-} ;;
     profile-train) # per-kernel time of one training step, batch TB= (2) in micro-batches of MB= (TB); the profile
       # log holds the denoising step first (before 2026-12-20 the profiled step was the first to use
       # the update's Adam-moment kernels)

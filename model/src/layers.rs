@@ -4,10 +4,11 @@
 //! matrix work and the result back to f32, because burn 0.21 has no autocast.
 //!
 //! Convolutions have two implementations with the same parameters, so a checkpoint serves
-//! both: burn's `conv2d` ([`ConvMode::Native`], fastest on the CPU backend) and an im2col
-//! through one large matrix product ([`ConvMode::Gemm`]: the nine shifted views of the padded
-//! input concatenated on channels, multiplied by the `[O, 9C]` weight), which takes burn's much
-//! faster matmul path on the GPU.
+//! both: burn's `conv2d` ([`ConvMode::Native`], fastest on the CPU backend, and on the GPU,
+//! where mmsim's build of burn-cuda runs it through cuDNN) and an im2col through one large
+//! matrix product ([`ConvMode::Gemm`]: the nine shifted views of the padded input concatenated
+//! on channels, multiplied by the `[O, 9C]` weight), which took burn's much faster matmul path
+//! on the GPU before cuDNN did.
 
 use burn::module::Param;
 use burn::nn::Initializer;
@@ -737,6 +738,77 @@ mod tests {
         compare("dense bias", bias.into_data().to_vec().unwrap(), rows_sum.into_data().to_vec().unwrap());
         let plain = split.valid().forward(xd.clone());
         compare("dense output", y.inner().into_data().to_vec().unwrap(), plain.into_data().to_vec().unwrap());
+    }
+
+    /// Both convolution modes give the same outputs and the same gradients of the input and the
+    /// weight, in both precisions, within `f32_tol` (relative to the norm) for f32 and bf16
+    /// rounding for bf16. On the GPU build that is cuDNN's forward, data and weight-gradient
+    /// convolutions against im2col products on cuBLAS: two implementations that share no code.
+    fn check_native_equals_gemm<B: Backend>(device: &B::Device, f32_tol: f32) {
+        type Ad<B> = Autodiff<B>;
+        fn run<B: Backend, const D: usize, const W: usize>(
+            x: &Tensor<B, D>,
+            weight: &Param<Tensor<Ad<B>, W>>,
+            f: impl Fn(Tensor<Ad<B>, D>) -> Tensor<Ad<B>, D>,
+        ) -> [Tensor<B, 1>; 3] {
+            let x = Tensor::<Ad<B>, D>::from_inner(x.clone()).require_grad();
+            let y = f(x.clone());
+            let grads = y.clone().square().sum().backward();
+            [
+                y.inner().flatten::<1>(0, D - 1),
+                x.grad(&grads).unwrap().flatten::<1>(0, D - 1),
+                weight.grad(&grads).unwrap().flatten::<1>(0, W - 1),
+            ]
+        }
+        let compare = |what: &str, tol: f32, a: [Tensor<B, 1>; 3], b: [Tensor<B, 1>; 3]| {
+            for (part, (a, b)) in
+                ["output", "input gradient", "weight gradient"].iter().zip(a.into_iter().zip(b))
+            {
+                let rel =
+                    ((a - b.clone()).square().sum() / b.square().sum()).sqrt().into_scalar().elem::<f32>();
+                assert!(rel < tol, "{what}: the {part} differs by {rel} (relative), more than {tol}");
+            }
+        };
+        let normal = Distribution::Normal(0.0, 1.0);
+        let x = Tensor::<B, 4>::random([3, 6, 9, 8], normal, device);
+        let xt = Tensor::<B, 5>::random([2, 4, 6, 3, 5], normal, device);
+        for (compute, tol) in [(Compute::F32, f32_tol), (Compute::Bf16, 2e-2)] {
+            let kernels = |conv| Kernels { conv, compute, ..Kernels::default() };
+            for (k, s) in [(3, 1), (3, 2), (1, 1), (1, 2)] {
+                let conv = Conv2d::<Ad<B>>::new(6, 10, k, s, device).with_kernels(kernels(ConvMode::Native));
+                let native = run(&x, &conv.weight, |x| conv.forward(x));
+                let gemm = conv.clone().with_kernels(kernels(ConvMode::Gemm));
+                compare(
+                    &format!("{compute:?} conv k={k} s={s}"),
+                    tol,
+                    native,
+                    run(&x, &gemm.weight, |x| gemm.forward(x)),
+                );
+            }
+            // The native temporal convolution reads a strided view of its input.
+            let conv =
+                TemporalConv::<Ad<B>>::new(6, 5, false, device).with_kernels(kernels(ConvMode::Native));
+            let native = run(&xt, &conv.weight, |x| conv.forward(x));
+            let gemm = conv.clone().with_kernels(kernels(ConvMode::Gemm));
+            compare(
+                &format!("{compute:?} temporal conv"),
+                tol,
+                native,
+                run(&xt, &gemm.weight, |x| gemm.forward(x)),
+            );
+        }
+    }
+
+    #[test]
+    fn native_and_gemm_convolutions_agree_in_gradients() {
+        check_native_equals_gemm::<TestBackend>(&Default::default(), 1e-5);
+    }
+
+    /// TF32 products on both sides: agreement to about 1e-3.
+    #[cfg(feature = "cuda")]
+    #[test]
+    fn native_and_gemm_convolutions_agree_on_cuda() {
+        check_native_equals_gemm::<burn::backend::Cuda>(&Default::default(), 5e-3);
     }
 
     #[test]
