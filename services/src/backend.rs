@@ -147,9 +147,10 @@ pub fn dispatch_autodiff<W: OnAutodiff>(
 }
 
 /// The kernels that pay for sampling on a device (measured: `docs/BENCHMARKS.md`). On the GPU
-/// the products take f32 operands (TF32 on the tensor cores): a batch-1 step and a 20-step clip
-/// were 7-27 % faster than with bf16 operands, whose casts cost more than they saved, and a
-/// batch-16 step no slower (H200, 2026-12-19).
+/// the products and convolutions take f32 operands (TF32 on the tensor cores): with cuDNN's
+/// convolutions a 20-step clip at batch 1 took 1,092 ms against 1,372 with bf16 operands, whose
+/// casts cost more than they save there; a batch-16 step is faster with bf16 (319.5 against
+/// 369.4 ms, H100, 2026-12-25), so batched sampling may pass `--compute bf16`.
 pub fn fast_settings(spec: DeviceSpec) -> Kernels {
     match spec {
         DeviceSpec::Cpu => Kernels {
@@ -164,9 +165,11 @@ pub fn fast_settings(spec: DeviceSpec) -> Kernels {
         // 2.9x burn's fallback and 2.4x the naive attention as a single op (H200, 2026-12-21).
         // Whole-row group norms with the build's `auto` reductions: a batch-1 clip 15 %, a
         // batch-16 step 6 % and a training step 10 % faster than the folded rows with burn's
-        // reductions (H100, 2026-12-25).
+        // reductions (H100, 2026-12-25). Convolutions as burn's `conv2d`, which the GPU build
+        // runs through cuDNN: a batch-16 step 20 % and a batch-1 step 7-13 % faster than the
+        // im2col products, at a third of the batch-16 memory (H100, 2026-12-25).
         DeviceSpec::Cuda(_) => Kernels {
-            conv: ConvMode::Gemm,
+            conv: ConvMode::Native,
             compute: Compute::F32,
             norm: NormMode::Rows,
             attention: AttentionMode::Module,
@@ -178,15 +181,15 @@ pub fn fast_settings(spec: DeviceSpec) -> Kernels {
 
 /// The kernels for training. On the GPU the products keep bf16 operands, which the backward
 /// pass stores at half the size of f32 ones (f32 operands were 3 % faster at 37 % more memory),
-/// and the weight gradients are split over groups of 1,024 rows: the paper's batch of 18 took
-/// 5.1 s a step against 8.1 s unsplit (H200, 2026-12-20; groups of 512 to 32,768 rows: 5.0 to
-/// 6.1 s), the dense layers' included (a convolutions-only split is not measured yet).
+/// and the dense layers' weight gradients are split over groups of 1,024 rows (with the im2col
+/// convolutions' split, the paper's batch of 18 took 5.1 s a step against 8.1 s unsplit, H200,
+/// 2026-12-20). cuDNN computes the convolutions' weight gradients itself: the batch of 18 in
+/// micro-batches of 9 took 1,551 ms against 2,039 with the split im2col products (H200,
+/// 2026-12-25).
 pub fn training_settings(spec: DeviceSpec) -> Kernels {
     match spec {
         DeviceSpec::Cpu => fast_settings(spec),
-        DeviceSpec::Cuda(_) => {
-            Kernels { compute: Compute::Bf16, split_k: 1024, split_k_dense: 1024, ..fast_settings(spec) }
-        }
+        DeviceSpec::Cuda(_) => Kernels { compute: Compute::Bf16, split_k_dense: 1024, ..fast_settings(spec) },
     }
 }
 
