@@ -7,16 +7,14 @@ cd "$(dirname "$0")/.."
 # cudarc picks its CUDA API version at build time; the GPU machine's driver speaks CUDA 13.
 export CUDARC_CUDA_VERSION="${CUDARC_CUDA_VERSION:-13000}"
 FEATURES="${FEATURES:-cuda,host-profile}"
-# Five of burn's and CubeCL's crates patched (scripts/patches/), for a build without autotune:
+# Four of burn's and CubeCL's crates patched (scripts/patches/), for a build without autotune:
 # burn-cubecl-fusion takes the fused matrix products' kernel from MMSIM_FUSED_MATMUL and the
 # fused reductions' routine from MMSIM_REDUCE (burn-cubecl the unfused ones' too), and
 # burn-cubecl the attention kernel from MMSIM_ATTENTION, so that the candidates autotune would
 # time can be compared on the GPU (docs/GPU.md). burn-cubecl runs the matrix products through
 # cuBLAS (MMSIM_MATMUL), unfused, and the 2D convolutions and their gradients through cuDNN
 # (MMSIM_CONV), from CubeCL's server thread (cubecl-runtime's submit_on_server, cubecl-cuda's
-# run_external). burn-autodiff merges graphs into the largest
-# (union by size), where it picked one in hash order and copied the forward pass's graph again
-# and again.
+# run_external). (burn-autodiff's fix is vendored for every build: vendor/README.md.)
 # The patched sources go in through `--config`, which rewrites Cargo.lock's entries for them:
 # the lock is restored on exit, so do not commit Cargo.lock while this runs.
 cargo fetch --locked --target x86_64-unknown-linux-gnu
@@ -37,7 +35,6 @@ patched() { # crate, version, patch files in order: the crate's own .crate sourc
   fi
   PATCH+=(--config "patch.crates-io.$crate.path='$dir'")
 }
-patched burn-autodiff 0.21.0 burn-autodiff-merge-by-size.patch
 patched burn-cubecl-fusion 0.21.0 burn-cubecl-fusion-matmul-selector.patch burn-cubecl-fusion-matmul-route.patch burn-cubecl-fusion-reduce-selector.patch
 patched burn-cubecl 0.21.0 burn-cubecl-attention-selector.patch burn-cubecl-cublas-matmul.patch burn-cubecl-flash-attention-f16.patch burn-cubecl-reduce-routine.patch burn-cubecl-cudnn-conv.patch
 patched cubecl-cuda 0.10.0 cubecl-cuda-run-external.patch
