@@ -39,6 +39,9 @@ pub struct TopicSpec {
     pub consumers: Vec<String>,
 }
 
+/// The supervisor's iceoryx2 node name, and its consumer name on the statistics topic.
+pub const SUPERVISOR: &str = "supervisor";
+
 impl TopicSpec {
     /// Shared memory the topic may take at most: every publisher's data segment holds a
     /// sample for each subscriber buffer slot and borrow, plus its own loans.
@@ -147,7 +150,8 @@ impl TopicPlan {
                 max_publishers: n_services + 2 + SPARE_PUBLISHERS,
                 max_subscribers: 2 + SPARE_SUBSCRIBERS,
                 buffer: 16,
-                consumers: Vec::new(),
+                // The supervisor answers each service's handshake on it (`Context::ports`).
+                consumers: vec![SUPERVISOR.to_string()],
             },
         );
         for s in pipeline.enabled() {

@@ -24,7 +24,7 @@ use serde::{Deserialize, Serialize};
 use shared_types::pipeline::{Pipeline, RestartPolicy, ServiceConfig};
 use shared_types::topic;
 
-use crate::plan::TopicPlan;
+use crate::plan::{self, TopicPlan};
 use crate::run_dir::{self, CONTROL_SOCKET, PIPELINE_FILE, PLAN_FILE, RunDir, RunLock, STATE_FILE};
 use crate::service::{EVENT_STOP, EXIT_BAD_INPUT, Ipc, ServiceStats, control_service_name};
 use crate::transport::{TensorSubscriber, TransportError};
@@ -241,12 +241,12 @@ impl Supervisor {
         run.write_json(PLAN_FILE, plan)?;
         let cfg = run.iceoryx_config()?;
         let node = NodeBuilder::new()
-            .name(&NodeName::new("supervisor").expect("valid name"))
+            .name(&NodeName::new(plan::SUPERVISOR).expect("valid name"))
             .config(&cfg)
             .create::<Ipc>()
             .map_err(|e| SupervisorError::Iceoryx(format!("cannot create the supervisor's node: {e:?}")))?;
         let stats_spec = plan.get(topic::STATS).expect("the plan always has a stats topic");
-        let stats = TensorSubscriber::<u8>::open(&node, stats_spec, None)?;
+        let stats = TensorSubscriber::<u8>::open(&node, stats_spec, stats_spec.slot_of(plan::SUPERVISOR))?;
         let socket_path = run.file(CONTROL_SOCKET);
         let socket =
             UnixListener::bind(&socket_path).map_err(|e| SupervisorError::Socket(socket_path.clone(), e))?;

@@ -747,6 +747,33 @@ mod tests {
         assert!(header.sent_ns > 0 && received_ns >= header.sent_ns);
     }
 
+    /// Why every service's statistics publisher waits for the supervisor (`Context::ports`):
+    /// iceoryx2 keeps an ended publisher's samples only for the subscribers that attached to it
+    /// while it lived.
+    #[test]
+    fn an_ended_publisher_is_heard_only_by_a_subscriber_that_attached_to_it() {
+        let base = tempfile::tempdir().unwrap();
+        let run = RunDir::create(base.path()).unwrap();
+        let s = spec("test/last-words", DType::U8, 8, &["sub"]);
+        let n = node(&run, "sub");
+        let sub = TensorSubscriber::<u8>::open(&n, &s, Some(0)).unwrap();
+        let last_words = |clip: u64, handshake: bool| {
+            let n = node(&run, &format!("pub{clip}"));
+            let mut p = TensorPublisher::<u8>::open(&n, &s, Duration::from_secs(1)).unwrap();
+            if handshake {
+                // What the subscriber's owner does on a hello between two of its ticks.
+                sub.acknowledge().unwrap();
+                assert!(p.wait_for_consumers(Duration::from_secs(10), &mut || false).unwrap().is_empty());
+            }
+            p.publish(TensorHeader::new(clip, DType::U8, &[1]), &[7]).unwrap();
+        };
+        last_words(1, false);
+        assert!(sub.receive().unwrap().is_none(), "published and gone before the subscriber looked");
+        last_words(2, true);
+        let r = sub.receive().unwrap().expect("the attached subscriber has the sample");
+        assert_eq!((r.header().clip_id, r.payload()), (2, &[7u8][..]));
+    }
+
     #[test]
     fn a_payload_larger_than_planned_is_refused() {
         let base = tempfile::tempdir().unwrap();

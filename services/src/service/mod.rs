@@ -165,6 +165,14 @@ impl Context {
             .map_err(|e| ServiceError::Iceoryx(format!("control listener: {e:?}")))?;
         let stats = TensorPublisher::<u8>::open(&self.node, self.spec(topic::STATS)?, self.stall_timeout())?;
         let inputs = Inputs { subs, control, stopping: Cell::new(false), stats: RefCell::new(Vec::new()) };
+        // iceoryx2 keeps an ended publisher's samples only for the subscribers that attached to
+        // it while it lived: unattached, the supervisor lost the last statistics of a service
+        // that ended between two of its ticks (a sink of a short stream, on a loaded machine).
+        let missing =
+            stats.wait_for_consumers(HANDSHAKE_TIMEOUT, &mut || inputs.stop_or_signal(&self.node))?;
+        if !missing.is_empty() {
+            tracing::warn!("the supervisor did not attach to the statistics in time; they may not reach it");
+        }
         let outputs = Outputs {
             pubs,
             stats,
@@ -576,6 +584,21 @@ mod tests {
         run.write_json(PLAN_FILE, &TopicPlan::derive(&pipeline, None).unwrap()).unwrap();
         run.write_json(PIPELINE_FILE, &pipeline).unwrap();
         let ctx = Context::load(run.clone(), "sink", "sink").unwrap();
+        // The supervisor's side of the statistics handshake, which `ports` waits for.
+        let stats_spec = ctx.spec(topic::STATS).unwrap().clone();
+        let run2 = run.clone();
+        std::thread::spawn(move || {
+            let node = NodeBuilder::new()
+                .name(&NodeName::new(crate::plan::SUPERVISOR).unwrap())
+                .config(&run2.iceoryx_config().unwrap())
+                .create::<ipc::Service>()
+                .unwrap();
+            let sub = crate::transport::TensorSubscriber::<u8>::open(&node, &stats_spec, Some(0)).unwrap();
+            for _ in 0..500 {
+                sub.drain_events().unwrap();
+                std::thread::sleep(Duration::from_millis(10));
+            }
+        });
         let (inputs, mut outputs) = ctx.ports().unwrap();
         // A bare iceoryx2 publisher in another thread: it sends and never notifies.
         let sender = std::thread::spawn(move || {
