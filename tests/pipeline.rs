@@ -252,10 +252,11 @@ fn a_backlog_at_the_sampler_loses_no_clip() {
     let f = fixture();
     let _cpu = cpu_to_itself();
     let s = Scratch::new();
-    // Forty denoising steps take the tiny sampler about 0.7 s a clip: four clips waiting outlast
-    // the stall timeout, and one clip (what a publisher waits for at most) is a third of it, so
-    // a machine three times slower still passes.
-    let stall_ms = 2500.0;
+    // Forty denoising steps take the tiny sampler 0.6-1.07 s a clip on two cores: the test holds
+    // while four clips waiting outlast the stall timeout and one clip (what a publisher waits
+    // for at most) does not, a window of 0.4-1.6 s a clip, so a machine 1.5x faster or slower
+    // than this one still passes. (At 2.5 s a clip of 0.6 s fell out of it.)
+    let stall_ms = 1600.0;
     let text = pipeline(f, "\"fast\"", "on-failure", "")
         .replace("steps = 3", "steps = 40")
         .replace("[run]\n", &format!("[run]\nstall_timeout_ms = {stall_ms}\n"));
