@@ -254,8 +254,8 @@ fn a_backlog_at_the_sampler_loses_no_clip() {
     let s = Scratch::new();
     // Forty denoising steps take the tiny sampler 0.6-1.07 s a clip on two cores: the test holds
     // while four clips waiting outlast the stall timeout and one clip (what a publisher waits
-    // for at most) does not, a window of 0.4-1.6 s a clip, so a machine 1.5x faster or slower
-    // than this one still passes. (At 2.5 s a clip of 0.6 s fell out of it.)
+    // for at most) does not, a window of 0.4-1.6 s a clip, so a machine up to 1.4x faster or
+    // slower than this one still passes. (At 2.5 s a clip of 0.6 s fell out of it.)
     let stall_ms = 1600.0;
     let text = pipeline(f, "\"fast\"", "on-failure", "")
         .replace("steps = 3", "steps = 40")

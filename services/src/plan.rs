@@ -148,7 +148,8 @@ impl TopicPlan {
                 dtype: DType::U8,
                 max_elements: MAX_JSON_BYTES,
                 max_publishers: n_services + 2 + SPARE_PUBLISHERS,
-                max_subscribers: 2 + SPARE_SUBSCRIBERS,
+                // The recorder; the supervisor is its planned consumer, counted below.
+                max_subscribers: 1 + SPARE_SUBSCRIBERS,
                 buffer: 16,
                 // The supervisor answers each service's handshake on it (`Context::ports`).
                 consumers: vec![SUPERVISOR.to_string()],

@@ -761,9 +761,12 @@ mod tests {
             let n = node(&run, &format!("pub{clip}"));
             let mut p = TensorPublisher::<u8>::open(&n, &s, Duration::from_secs(1)).unwrap();
             if handshake {
-                // What the subscriber's owner does on a hello between two of its ticks.
-                sub.acknowledge().unwrap();
-                assert!(p.wait_for_consumers(Duration::from_secs(10), &mut || false).unwrap().is_empty());
+                // The subscriber's owner answers the hello on its next tick, as the supervisor does.
+                let mut tick = || {
+                    sub.drain_events().unwrap();
+                    false
+                };
+                assert!(p.wait_for_consumers(Duration::from_secs(10), &mut tick).unwrap().is_empty());
             }
             p.publish(TensorHeader::new(clip, DType::U8, &[1]), &[7]).unwrap();
         };

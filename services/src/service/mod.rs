@@ -128,28 +128,14 @@ impl Context {
         Duration::from_millis(self.pipeline.run.stall_timeout_ms)
     }
 
-    /// Opens the declared inputs (as planned consumer) and outputs, and the control port.
+    /// Opens the control port, the statistics, the declared inputs (as planned consumer) and
+    /// outputs.
     ///
     /// A service calls it once its slow setup (weights, warm-up) is done: once subscribed it
     /// must read, since a publisher that finds its buffer full for `stall_timeout_ms` skips it.
     /// (Subscribed first, a sampler warming up on a loaded machine lost 3 of 16 clips so.) Its
     /// publishers wait up to [`HANDSHAKE_TIMEOUT`] for it to subscribe.
     pub fn ports(&self) -> Result<(Inputs, Outputs), ServiceError> {
-        let mut subs = Vec::new();
-        for t in &self.config.inputs {
-            if t == topic::WILDCARD {
-                for spec in self.plan.topics.values() {
-                    subs.push(AnySubscriber::open(&self.node, spec, spec.slot_of(&self.config.name))?);
-                }
-            } else {
-                let spec = self.spec(t)?;
-                subs.push(AnySubscriber::open(&self.node, spec, spec.slot_of(&self.config.name))?);
-            }
-        }
-        let mut pubs = Vec::new();
-        for t in &self.config.outputs {
-            pubs.push(AnyPublisher::open(&self.node, self.spec(t)?, self.stall_timeout())?);
-        }
         let control = self
             .node
             .service_builder(
@@ -163,15 +149,31 @@ impl Context {
             .listener_builder()
             .create()
             .map_err(|e| ServiceError::Iceoryx(format!("control listener: {e:?}")))?;
+        let mut inputs =
+            Inputs { subs: Vec::new(), control, stopping: Cell::new(false), stats: RefCell::new(Vec::new()) };
         let stats = TensorPublisher::<u8>::open(&self.node, self.spec(topic::STATS)?, self.stall_timeout())?;
-        let inputs = Inputs { subs, control, stopping: Cell::new(false), stats: RefCell::new(Vec::new()) };
         // iceoryx2 keeps an ended publisher's samples only for the subscribers that attached to
         // it while it lived: unattached, the supervisor lost the last statistics of a service
         // that ended between two of its ticks (a sink of a short stream, on a loaded machine).
+        // Waited for before subscribing, so that no upstream waits on this service meanwhile.
         let missing =
             stats.wait_for_consumers(HANDSHAKE_TIMEOUT, &mut || inputs.stop_or_signal(&self.node))?;
         if !missing.is_empty() {
             tracing::warn!("the supervisor did not attach to the statistics in time; they may not reach it");
+        }
+        for t in &self.config.inputs {
+            if t == topic::WILDCARD {
+                for spec in self.plan.topics.values() {
+                    inputs.subs.push(AnySubscriber::open(&self.node, spec, spec.slot_of(&self.config.name))?);
+                }
+            } else {
+                let spec = self.spec(t)?;
+                inputs.subs.push(AnySubscriber::open(&self.node, spec, spec.slot_of(&self.config.name))?);
+            }
+        }
+        let mut pubs = Vec::new();
+        for t in &self.config.outputs {
+            pubs.push(AnyPublisher::open(&self.node, self.spec(t)?, self.stall_timeout())?);
         }
         let outputs = Outputs {
             pubs,
@@ -586,20 +588,26 @@ mod tests {
         let ctx = Context::load(run.clone(), "sink", "sink").unwrap();
         // The supervisor's side of the statistics handshake, which `ports` waits for.
         let stats_spec = ctx.spec(topic::STATS).unwrap().clone();
-        let run2 = run.clone();
-        std::thread::spawn(move || {
-            let node = NodeBuilder::new()
-                .name(&NodeName::new(crate::plan::SUPERVISOR).unwrap())
-                .config(&run2.iceoryx_config().unwrap())
-                .create::<ipc::Service>()
-                .unwrap();
-            let sub = crate::transport::TensorSubscriber::<u8>::open(&node, &stats_spec, Some(0)).unwrap();
-            for _ in 0..500 {
-                sub.drain_events().unwrap();
-                std::thread::sleep(Duration::from_millis(10));
+        let (run2, attached) = (run.clone(), std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false)));
+        let supervisor = std::thread::spawn({
+            let attached = attached.clone();
+            move || {
+                let node = NodeBuilder::new()
+                    .name(&NodeName::new(crate::plan::SUPERVISOR).unwrap())
+                    .config(&run2.iceoryx_config().unwrap())
+                    .create::<ipc::Service>()
+                    .unwrap();
+                let sub =
+                    crate::transport::TensorSubscriber::<u8>::open(&node, &stats_spec, Some(0)).unwrap();
+                while !attached.load(std::sync::atomic::Ordering::Relaxed) {
+                    sub.drain_events().unwrap();
+                    std::thread::sleep(Duration::from_millis(10));
+                }
             }
         });
         let (inputs, mut outputs) = ctx.ports().unwrap();
+        attached.store(true, std::sync::atomic::Ordering::Relaxed);
+        supervisor.join().unwrap();
         // A bare iceoryx2 publisher in another thread: it sends and never notifies.
         let sender = std::thread::spawn(move || {
             let node =
