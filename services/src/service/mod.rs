@@ -539,9 +539,13 @@ pub fn serve(inputs: &Inputs, outputs: &mut Outputs, handler: &mut impl Handler)
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::plan::SUPERVISOR;
     use crate::run_dir::{PIPELINE_FILE, PLAN_FILE};
+    use crate::transport::TensorSubscriber;
     use iceoryx2::port::update_connections::UpdateConnections;
     use shared_types::DType;
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
 
     #[test]
     fn quantiles_interpolate_between_order_statistics() {
@@ -588,25 +592,24 @@ mod tests {
         let ctx = Context::load(run.clone(), "sink", "sink").unwrap();
         // The supervisor's side of the statistics handshake, which `ports` waits for.
         let stats_spec = ctx.spec(topic::STATS).unwrap().clone();
-        let (run2, attached) = (run.clone(), std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false)));
+        let attached = Arc::new(AtomicBool::new(false));
         let supervisor = std::thread::spawn({
-            let attached = attached.clone();
+            let (run, attached) = (run.clone(), attached.clone());
             move || {
                 let node = NodeBuilder::new()
-                    .name(&NodeName::new(crate::plan::SUPERVISOR).unwrap())
-                    .config(&run2.iceoryx_config().unwrap())
+                    .name(&NodeName::new(SUPERVISOR).unwrap())
+                    .config(&run.iceoryx_config().unwrap())
                     .create::<ipc::Service>()
                     .unwrap();
-                let sub =
-                    crate::transport::TensorSubscriber::<u8>::open(&node, &stats_spec, Some(0)).unwrap();
-                while !attached.load(std::sync::atomic::Ordering::Relaxed) {
+                let sub = TensorSubscriber::<u8>::open(&node, &stats_spec, Some(0)).unwrap();
+                while !attached.load(Ordering::Relaxed) {
                     sub.drain_events().unwrap();
                     std::thread::sleep(Duration::from_millis(10));
                 }
             }
         });
         let (inputs, mut outputs) = ctx.ports().unwrap();
-        attached.store(true, std::sync::atomic::Ordering::Relaxed);
+        attached.store(true, Ordering::Relaxed);
         supervisor.join().unwrap();
         // A bare iceoryx2 publisher in another thread: it sends and never notifies.
         let sender = std::thread::spawn(move || {
