@@ -142,9 +142,14 @@ impl Noise {
         shape: [usize; D],
         device: &B::Device,
     ) -> Tensor<B, D> {
+        Tensor::from_data(self.normal_data(shape), device)
+    }
+
+    /// The values [`Self::normal`] uploads, on the host.
+    pub fn normal_data<const D: usize>(&mut self, shape: [usize; D]) -> TensorData {
         let n: usize = shape.iter().product();
         let v: Vec<f32> = (0..n).map(|_| StandardNormal.sample(&mut self.rng)).collect();
-        Tensor::from_data(TensorData::new(v, shape), device)
+        TensorData::new(v, shape)
     }
 
     /// Uniform integer timesteps in `0..t`, one per sample.
@@ -193,17 +198,19 @@ pub fn ddim_step<B: Backend>(
     (x0 * ab_prev.sqrt() as f32 + eps * dir as f32, sigma)
 }
 
-/// Draws a sample by running `model(x_t, t) → v` from pure noise down to `x_0`.
+/// Draws a sample by running `model(x_t, t) → v` from pure noise `x_T` down to `x_0`; the
+/// stochastic steps (DDPM, DDIM with η > 0) draw theirs from `noise`.
 pub fn sample<B: Backend>(
     schedule: &Schedule,
     cfg: SamplerConfig,
-    shape: [usize; 5],
+    x_t: Tensor<B, 5>,
     noise: &mut Noise,
-    device: &B::Device,
     mut model: impl FnMut(Tensor<B, 5>, i64) -> Tensor<B, 5>,
 ) -> Tensor<B, 5> {
     let ts = schedule.respaced(cfg.steps.clamp(1, schedule.len()));
-    let mut x = noise.normal::<B, 5>(shape, device);
+    let (shape, device) = (x_t.dims(), x_t.device());
+    let device = &device;
+    let mut x = x_t;
     let mut previous_x0: Option<(Tensor<B, 5>, f64)> = None;
     for (i, &t) in ts.iter().enumerate() {
         let t_prev = ts.get(i + 1).copied().unwrap_or(-1);
@@ -314,9 +321,12 @@ mod tests {
         let model = |x: Tensor<TestBackend, 5>, _t: i64| x * 0.3;
         for kind in [SamplerKind::Ddpm, SamplerKind::Ddim, SamplerKind::DpmSolver2M] {
             let cfg = SamplerConfig { kind, steps: 10, eta: 0.5 };
-            let a = sample(&s, cfg, [1, 2, 3, 4, 4], &mut Noise::new(7), &d, model).into_data();
-            let b = sample(&s, cfg, [1, 2, 3, 4, 4], &mut Noise::new(7), &d, model).into_data();
-            let c = sample(&s, cfg, [1, 2, 3, 4, 4], &mut Noise::new(8), &d, model).into_data();
+            let draw = |seed| {
+                let mut noise = Noise::new(seed);
+                let x_t = noise.normal([1, 2, 3, 4, 4], &d);
+                sample(&s, cfg, x_t, &mut noise, model).into_data()
+            };
+            let (a, b, c) = (draw(7), draw(7), draw(8));
             assert_eq!(a, b, "{kind:?}");
             assert_ne!(a, c, "{kind:?}");
         }
@@ -331,7 +341,9 @@ mod tests {
         let target = Tensor::<TestBackend, 5>::full([1, 1, 3, 2, 2], 0.4, &d);
         for kind in [SamplerKind::Ddpm, SamplerKind::Ddim, SamplerKind::DpmSolver2M] {
             let cfg = SamplerConfig { kind, steps: 25, eta: 0.0 };
-            let out = sample(&s, cfg, [1, 1, 3, 2, 2], &mut Noise::new(3), &d, |x, t| {
+            let mut noise = Noise::new(3);
+            let x_t = noise.normal([1, 1, 3, 2, 2], &d);
+            let out = sample(&s, cfg, x_t, &mut noise, |x, t| {
                 let ab = s.alpha_bar(t);
                 (x * ab.sqrt() as f32 - target.clone()) / (1.0 - ab).sqrt() as f32
             });

@@ -284,7 +284,8 @@ impl<B: Backend> Simulator<B> {
         cfg: SamplerConfig,
         noise: &mut Noise,
     ) -> Tensor<B, 5> {
-        sample_clip(&self.unet, &self.config, context, tokens, schedule, cfg, noise, || {})
+        let x_t = noise.normal(clip_shape(&self.config, &context), &context.device());
+        sample_clip(&self.unet, &self.config, context, tokens, x_t, schedule, cfg, noise, || {})
     }
 }
 
@@ -385,26 +386,33 @@ pub fn denoise<B: Backend>(
     unet.forward(noisy, seen, t, tokens_per_frame(c, tokens))
 }
 
-/// Samples the predicted frames of a clip; `between_steps` runs after each denoising step (the
-/// sampler service reads its inputs there, so nothing waits for it a whole clip).
+/// The shape of a clip's predicted frames, and of the noise its sampling starts from.
+pub fn clip_shape<B: Backend>(c: &SimulatorConfig, context: &Tensor<B, 5>) -> [usize; 5] {
+    let [b, _, _, h, w] = context.dims();
+    [b, c.horizon, 3, h, w]
+}
+
+/// Samples the predicted frames of a clip from the noise `x_t` ([`clip_shape`]);
+/// `between_steps` runs after each denoising step (the sampler service reads its inputs there,
+/// so nothing waits for it a whole clip).
 ///
 /// # Shapes
 /// - `context`: `[B, history, 3, H, W]` in [-1, 1], `tokens`: `[B, h_a + F, d]`
-/// - output: `[B, F, 3, H, W]` in [-1, 1]
+/// - `x_t` and the output: `[B, F, 3, H, W]`, the output in [-1, 1]
 #[allow(clippy::too_many_arguments)]
 pub fn sample_clip<B: Backend>(
     unet: &UNet3d<B>,
     c: &SimulatorConfig,
     context: Tensor<B, 5>,
     tokens: Tensor<B, 3>,
+    x_t: Tensor<B, 5>,
     schedule: &Schedule,
     cfg: SamplerConfig,
     noise: &mut Noise,
     mut between_steps: impl FnMut(),
 ) -> Tensor<B, 5> {
-    let [b, _, _, h, w] = context.dims();
-    let device = context.device();
-    sample(schedule, cfg, [b, c.horizon, 3, h, w], noise, &device, |x, t| {
+    let b = context.dims()[0];
+    sample(schedule, cfg, x_t, noise, |x, t| {
         let v = denoise(unet, c, x, context.clone(), &vec![t; b], tokens.clone());
         between_steps();
         v
