@@ -6,7 +6,7 @@ placement), built from the same preset JSON, in bf16 autocast with `scaled_dot_p
 It prints one JSON object per measurement, with the keys of `mmsim bench model --json`.
 
 usage: python3 bench/unet_torch.py model/presets/paper.json [--batch 1,16] [--train-batch 18,8]
-                                   [--clip-steps 10,20,50] [--compile]
+                                   [--clip-steps 10,20,50] [--compile] [--cuda-graph]
 """
 import argparse
 import json
@@ -237,6 +237,7 @@ def main():
     p.add_argument("--compile", action="store_true", help="also time torch.compile (CUDA graphs)")
     p.add_argument("--only-compiled", action="store_true", help="with --compile, skip the eager runs")
     p.add_argument("--mode", default="reduce-overhead", help="torch.compile mode (reduce-overhead uses CUDA graphs)")
+    p.add_argument("--cuda-graph", action="store_true", help="also time each eager clip captured as one CUDA graph (torch.cuda.graph), as mmsim's `--cuda-graph`")
     p.add_argument("--flops", type=float, default=None, help="FLOPs of one batch-1 step (from mmsim model-info)")
     p.add_argument("--profile", action="store_true", help="print the CUDA kernels of one batch-1 step by total time (stderr), then exit")
     a = p.parse_args()
@@ -292,6 +293,21 @@ def main():
                     for i in range(steps):
                         y = y - 0.01 * m(y, x[1], x[2], x[3])
                 emit(f"clip@{steps}", 1, bench(clip, max(a.repeats // 2, 3)), steps)
+                if a.cuda_graph and m is net:
+                    # Warmed up on a side stream, then captured; autocast may not cache its casts
+                    # across a capture (torch.cuda.graph's documentation).
+                    with torch.autocast("cuda", dtype=torch.bfloat16, cache_enabled=False):
+                        side = torch.cuda.Stream()
+                        side.wait_stream(torch.cuda.current_stream())
+                        with torch.cuda.stream(side):
+                            clip()
+                        torch.cuda.current_stream().wait_stream(side)
+                        graph = torch.cuda.CUDAGraph()
+                        with torch.cuda.graph(graph):
+                            clip()
+                    eager_label, label = label, label + ", CUDA graph"
+                    emit(f"clip@{steps}", 1, bench(graph.replay, max(a.repeats // 2, 3)), steps)
+                    label = eager_label
         for tb in [int(v) for v in a.train_batch.split(",") if int(v) > 0]:
             net.train()
             opt = torch.optim.Adam(net.parameters(), lr=1e-4, betas=(0.9, 0.99), fused=True)

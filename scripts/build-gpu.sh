@@ -37,30 +37,30 @@ patched() { # crate, version, patch files in order: the crate's own .crate sourc
 }
 patched burn-cubecl-fusion 0.21.0 burn-cubecl-fusion-matmul-selector.patch burn-cubecl-fusion-matmul-route.patch burn-cubecl-fusion-reduce-selector.patch
 patched burn-cubecl 0.21.0 burn-cubecl-attention-selector.patch burn-cubecl-cublas-matmul.patch burn-cubecl-flash-attention-f16.patch burn-cubecl-reduce-routine.patch burn-cubecl-cudnn-conv.patch
-patched cubecl-cuda 0.10.0 cubecl-cuda-run-external.patch
-patched cubecl-runtime 0.10.0 cubecl-runtime-submit-on-server.patch
+patched cubecl-cuda 0.10.0 cubecl-cuda-run-external.patch cubecl-cuda-graphs.patch
+patched cubecl-runtime 0.10.0 cubecl-runtime-submit-on-server.patch cubecl-runtime-hold-free.patch
 cargo build --release -j2 "${PATCH[@]}" --features "$FEATURES" --target-dir target/cuda --bin mmsim
 if [[ "${1:-}" == "--tests" ]]; then
-  # The model's tests, CUDA ones included, as a binary to run there. Selecting services too
-  # gives every dependency the binary's features, so nothing is compiled a second time.
+  # The model's and the services' tests, CUDA ones included, as binaries to run there.
+  # Selecting both gives every dependency the binary's features, so nothing is compiled twice.
   cargo test --release -j2 "${PATCH[@]}" --features "$(sed 's/\([^,]*\)/services\/\1/g' <<< "$FEATURES")" --target-dir target/cuda -p model -p services --lib --no-run --message-format=json \
     | python3 -c 'import json,sys
 for l in sys.stdin:
     m=json.loads(l)
-    if m.get("reason")=="compiler-artifact" and m.get("executable") and m["target"]["name"]=="model": print(m["executable"])' > target/cuda/model-tests.txt
+    if m.get("reason")=="compiler-artifact" and m.get("executable") and m["target"]["name"] in ("model", "services"): print(m["target"]["name"], m["executable"])' > target/cuda/tests.txt
 fi
 # Keep the kernel cache a device call brought back (gpu-bench.sh restores it there).
 [[ -f gpu-bin/cubecl-cache.tgz ]] && mv gpu-bin/cubecl-cache.tgz target/cuda/
 rm -rf gpu-bin && mkdir -p gpu-bin/lib
 cp target/cuda/release/mmsim gpu-bin/
-[[ -f target/cuda/model-tests.txt ]] && cp "$(cat target/cuda/model-tests.txt)" gpu-bin/model-tests
+[[ -f target/cuda/tests.txt ]] && while read -r name exe; do cp "$exe" "gpu-bin/$name-tests"; done < target/cuda/tests.txt
 # Everything the binary links beyond glibc and the CUDA driver (which the machine provides).
 ldd gpu-bin/mmsim | awk '/=> \//{print $3}' \
   | grep -vE '/(libc|libm|libdl|libpthread|librt|libgcc_s|ld-linux[^/]*|libcuda)\.so' \
   | xargs -r -I{} cp -L {} gpu-bin/lib/
 # The symbol table stays (host-profile's flame graphs name functions by it); line tables go.
 strip --strip-debug gpu-bin/mmsim
-[[ -f gpu-bin/model-tests ]] && strip gpu-bin/model-tests
+for t in gpu-bin/*-tests; do [[ -f $t ]] && strip "$t"; done
 # One archive: the device call's carry takes at most 64 MiB, and the raw folder is larger.
 tar czf gpu-bundle.tgz -C gpu-bin . && rm -rf gpu-bin && mkdir gpu-bin && mv gpu-bundle.tgz gpu-bin/bundle.tgz
 [[ -f target/cuda/cubecl-cache.tgz ]] && mv target/cuda/cubecl-cache.tgz gpu-bin/

@@ -79,7 +79,8 @@ for what in "$@"; do
   case $what in
     ops) step burn-ops 300 $B bench ops --device cuda --json --repeats 10
       step torch-ops 90 python3 bench/ops_torch.py --repeats 10 ;;
-    tests) step model-tests 300 $G/model-tests --test-threads 1 on_cuda ;;
+    tests) step model-tests 300 $G/model-tests --test-threads 1 on_cuda
+      [[ -x $G/services-tests ]] && step services-tests 120 $G/services-tests --test-threads 1 on_cuda ;;
     tiny) step burn-tiny 90 $B bench model --preset tiny --device cuda --json --repeats 5 ;;
     paper) step burn-paper-gemm-bf16 240 $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1,16 --train-batch 0 --repeats 5 ;;
     train) # the paper's batch of 18, two clips at a time: at about 15 GB of autodiff state a clip,
@@ -96,6 +97,8 @@ for what in "$@"; do
     paper-quick) step burn-paper-quick 240 $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1,16 --clip-steps 20 --train-batch 0 --repeats 3 ;;
     paper-b1) step burn-paper-b1 ${LIMIT:-400} $B bench model --preset paper --device cuda --json ${CONV:+--conv $CONV} --compute ${COMPUTE:-f32} --batch 1 --clip-steps 20 --train-batch 0 --repeats 3 ${EXTRA:-} ;;
     paper-b16) step burn-paper-b16 ${LIMIT:-120} $B bench model --preset paper --device cuda --json ${CONV:+--conv $CONV} --compute ${COMPUTE:-f32} --batch 16 --clip-steps 0 --train-batch 0 --repeats 5 ${EXTRA:-} ;;
+    paper-graph) # the batch-1 clips op by op and as CUDA graphs (checked against each other first)
+      step burn-paper-graph ${LIMIT:-400} $B bench model --preset paper --device cuda --json ${CONV:+--conv $CONV} --compute ${COMPUTE:-f32} --batch 1 --clip-steps ${STEPS:-10,20,50} --train-batch 0 --repeats 3 --cuda-graph ${EXTRA:-} ;;
     profile-b1|profile-b16) # per-kernel time of a denoising step at batch 1 or 16
       b=${what#profile-b} name=burn-paper-profile; [[ $b == 16 ]] && name+=-b16
       step $name ${LIMIT:-200} env -C $P $B bench model --preset paper --device cuda --json ${CONV:+--conv $CONV} --compute ${COMPUTE:-f32} --batch $b --clip-steps 0 --train-batch 0 --repeats 2 ${EXTRA:-} ;;
@@ -139,6 +142,7 @@ for what in "$@"; do
     torch-profile) step torch-paper-profile 60 python3 bench/unet_torch.py model/presets/paper.json --profile ;;
     torch-train) # TB= the batch (18; an H100 holds 8)
       step torch-paper-train 120 python3 bench/unet_torch.py model/presets/paper.json --flops "$FLOPS" --batch 1 --clip-steps 0 --train-batch ${TB:-18} --repeats 6 ;;
+    torch-graph) step torch-paper-graph 150 python3 bench/unet_torch.py model/presets/paper.json --flops "$FLOPS" --batch 1 --clip-steps ${STEPS:-10,20,50} --train-batch 0 --repeats 6 --cuda-graph ;;
     torch-quick) step torch-paper-quick 70 python3 bench/unet_torch.py model/presets/paper.json --flops "$FLOPS" --clip-steps 20 --train-batch 0 --repeats 5 ;;
     tests-quick) step model-tests 60 $G/model-tests --test-threads 1 bf16_compute_on_cuda ;;
     native) step burn-paper-native-bf16 200 $B bench model --preset paper --device cuda --json --conv native --compute bf16 --batch 1,16 --clip-steps 20 --train-batch 0 --repeats 5 ;;

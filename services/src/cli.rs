@@ -523,6 +523,10 @@ pub struct BenchModelArgs {
     /// Sampler steps of the clip latencies (0: no clip)
     #[arg(long, value_delimiter = ',', default_value = "10,20,50")]
     pub clip_steps: Vec<usize>,
+    /// Also time each clip as one CUDA graph, captured once and replayed, after checking that
+    /// its replays equal the clip run op by op on two inputs (CUDA only)
+    #[arg(long)]
+    pub cuda_graph: bool,
     /// `native` or `gemm` convolutions (default: the device's fast choice)
     #[arg(long)]
     pub conv: Option<String>,

@@ -21,6 +21,8 @@ pub mod bench;
 pub mod cli;
 pub mod commands;
 pub mod compare;
+#[cfg(feature = "cuda")]
+pub mod cuda_graph;
 pub mod data;
 pub mod doctor;
 pub mod geometry;

@@ -113,6 +113,7 @@ pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
         split_k: args.split_k.unwrap_or(d.split_k),
         split_k_dense: args.split_k_dense.unwrap_or(d.split_k_dense),
     };
+    anyhow::ensure!(!args.cuda_graph || gpu, "`--cuda-graph` needs a CUDA device (`--device cuda`)");
     let job = model::ModelBench {
         preset: args.preset,
         device,
@@ -121,6 +122,7 @@ pub fn run_model(args: BenchModelArgs) -> Result<ExitCode> {
         batches: if args.batch.is_empty() { if gpu { vec![1, 16] } else { vec![1, 4] } } else { args.batch },
         train_batch: args.train_batch.unwrap_or(if gpu { 18 } else { 4 }),
         clip_steps: args.clip_steps,
+        cuda_graph: args.cuda_graph,
         micro_batch: args.micro_batch,
         repeats: args.repeats.max(1),
         host_profile: args.host_profile.map(HostProfiler::new).transpose()?,

@@ -3,7 +3,8 @@
 //!
 //! - `denoise`: one UNet evaluation (a denoising step) at each batch size;
 //! - `clip`: one clip sampled (history → horizon frames) at 10, 20 and 50 DPM-Solver++ steps,
-//!   batch 1, fusion and encoders included;
+//!   batch 1, fusion and encoders included; with `--cuda-graph`, also as one CUDA graph replayed
+//!   (`crate::cuda_graph`), inputs written and output read back;
 //! - `train`: one training step (forward, backward, Adam) at the training batch size.
 
 use anyhow::Result;
@@ -48,6 +49,8 @@ pub struct ModelBench {
     pub batches: Vec<usize>,
     pub train_batch: usize,
     pub clip_steps: Vec<usize>,
+    /// Also time each clip as a replayed CUDA graph.
+    pub cuda_graph: bool,
     /// Gradient accumulation in the training step ([`OptimConfig::micro_batch`]).
     pub micro_batch: Option<usize>,
     pub repeats: usize,
@@ -124,6 +127,18 @@ impl OnAutodiff for ModelBench {
                 cpu_ms = timing.cpu_ms,
                 "clip"
             );
+            if self.cuda_graph {
+                let timing =
+                    graph_clip(&sim, &cfg, &batch, &schedule, sampler, &device, self.repeats.min(5))?;
+                rows.push(row(
+                    &format!("clip@{steps}, CUDA graph"),
+                    1,
+                    timing,
+                    Some(cfg.unet.flops(1) * steps as u64),
+                    self.kernels,
+                ));
+                tracing::info!(steps, ms = timing.ms, host_ms = timing.host_ms, "clip as a CUDA graph");
+            }
         }
         drop(sim);
         if self.train_batch > 0 {
@@ -162,4 +177,88 @@ impl OnAutodiff for ModelBench {
         }
         Ok(rows)
     }
+}
+
+/// One clip as a CUDA graph: captured once, checked against the clip run op by op on the
+/// batch's inputs and on a second batch's, then timed. Each timed call writes the inputs,
+/// launches and reads the predicted frames back.
+#[cfg(feature = "cuda")]
+fn graph_clip<B: Backend>(
+    sim: &Simulator<B>,
+    cfg: &SimulatorConfig,
+    batch: &Batch<B>,
+    schedule: &Schedule,
+    sampler: SamplerConfig,
+    device: &B::Device,
+    repeats: usize,
+) -> Result<Timing> {
+    use std::any::Any;
+
+    use crate::backend::Gpu;
+    use crate::cuda_graph;
+    // `--cuda-graph` runs on CUDA devices only (`run_model`), where `B` is `Gpu`.
+    let (Some(sim), Some(batch), Some(device)) = (
+        (sim as &dyn Any).downcast_ref::<Simulator<Gpu>>(),
+        (batch as &dyn Any).downcast_ref::<Batch<Gpu>>(),
+        (device as &dyn Any).downcast_ref::<burn::backend::cuda::CudaDevice>(),
+    ) else {
+        anyhow::bail!("a CUDA graph needs the CUDA backend");
+    };
+    // The frames and signals are the graph's inputs; which modalities are present is fixed.
+    let inputs = |b: &Batch<Gpu>| -> Vec<TensorData> {
+        let mut data = vec![b.frames.clone().into_data()];
+        data.extend(b.signals.iter().map(|s| s.clone().into_data()));
+        data
+    };
+    let eager = |b: &Batch<Gpu>| sim.predict(b, schedule, sampler, &mut Noise::new(3)).into_data();
+    let present = batch.present.clone();
+    // Read before the capture, which may not wait for the device.
+    let captured = inputs(batch);
+    let mut graph = cuda_graph::capture(device, |rec| {
+        let mut data = captured.into_iter();
+        let frames = rec.input::<5>(data.next().expect("frames"));
+        let signals = data.map(|s| rec.input::<3>(s)).collect();
+        sim.predict(
+            &Batch { frames, signals, present: present.clone() },
+            schedule,
+            sampler,
+            &mut Noise::new(3),
+        )
+    })?;
+    let other = Batch::<Gpu> { present: present.clone(), ..Batch::random(cfg, 1, device) };
+    for (name, b) in [("the captured batch", batch), ("a second batch", &other)] {
+        let (want, got) = (eager(b), graph.run(&inputs(b))?);
+        let diff = max_abs_diff(&want, &got);
+        tracing::info!(nodes = graph.nodes(), diff, "graph replay on {name} against the clip op by op");
+        anyhow::ensure!(
+            diff <= 1e-3,
+            "the CUDA graph's clip on {name} differs from the clip op by op by {diff}"
+        );
+    }
+    let data = inputs(batch);
+    super::time_profiled::<Gpu, _>(device, repeats, None, || {
+        graph.run(&data).expect("a checked graph replays")
+    })
+}
+
+#[cfg(not(feature = "cuda"))]
+fn graph_clip<B: Backend>(
+    _: &Simulator<B>,
+    _: &SimulatorConfig,
+    _: &Batch<B>,
+    _: &Schedule,
+    _: SamplerConfig,
+    _: &B::Device,
+    _: usize,
+) -> Result<Timing> {
+    anyhow::bail!("CUDA graphs need a build with `--features cuda`")
+}
+
+#[cfg(feature = "cuda")]
+fn max_abs_diff(a: &TensorData, b: &TensorData) -> f32 {
+    let (a, b) = (a.to_vec::<f32>().expect("f32 frames"), b.to_vec::<f32>().expect("f32 frames"));
+    a.iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(if a.len() == b.len() { 0.0 } else { f32::INFINITY }, f32::max)
 }
