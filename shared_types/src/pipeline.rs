@@ -101,6 +101,9 @@ pub struct ServiceSection {
     pub steps: Option<u32>,
     /// Sampler: DDIM stochasticity in [0, 1].
     pub eta: Option<f64>,
+    /// Sampler on CUDA: sample each clip as one CUDA graph, captured at start-up, which a
+    /// deterministic sampler only (DPM-Solver++, or DDIM with η = 0) can replay.
+    pub cuda_graph: Option<bool>,
     /// Ingest: `fast`, `realtime`, or a multiple of the recording's rate.
     pub rate: Option<toml::Value>,
     /// Pattern source: the shapes it sends, one per message in turn.
@@ -302,6 +305,7 @@ pub struct ServiceConfig {
     pub sampler: SamplerKind,
     pub steps: u32,
     pub eta: f64,
+    pub cuda_graph: bool,
     pub rate: Rate,
     pub shapes: Vec<Vec<usize>>,
     pub dtypes: Vec<crate::DType>,
@@ -693,6 +697,19 @@ fn check(raw: &PipelineFile, p: &mut Problems) -> Pipeline {
         if !(0.0..=1.0).contains(&eta) {
             p.push(&at("eta"), format!("{eta} is out of range; expected 0 to 1"));
         }
+        let cuda_graph = s.cuda_graph.unwrap_or(false);
+        if cuda_graph {
+            if kind != Some(ServiceKind::Sampler) {
+                p.push(&at("cuda_graph"), "only a sampler samples clips as CUDA graphs");
+            } else if !device.starts_with("cuda") {
+                p.push(&at("cuda_graph"), format!("CUDA graphs need a CUDA device; `device` is `{device}`"));
+            } else if sampler == SamplerKind::Ddpm || eta > 0.0 {
+                p.push(
+                    &at("cuda_graph"),
+                    "a CUDA graph replays the noise drawn when it was captured; expected a deterministic sampler (dpm++2m, or ddim with eta = 0)",
+                );
+            }
+        }
         let rate = match &s.rate {
             None => Rate::Fast,
             Some(toml::Value::String(v)) if v == "fast" => Rate::Fast,
@@ -788,6 +805,7 @@ fn check(raw: &PipelineFile, p: &mut Problems) -> Pipeline {
             sampler,
             steps,
             eta,
+            cuda_graph,
             rate,
             shapes,
             dtypes: if s.dtypes.is_some() { dtypes } else { vec![crate::DType::F32; s.outputs.len()] },
@@ -908,6 +926,29 @@ restart = "never"
         // A missing top-level table is the document's, not its first entry's.
         let ps = problems("[[service]]\nname = \"a\"\nkind = \"relay\"\n");
         assert_eq!((ps[0].path.as_str(), ps[0].line), ("run", None), "{}", ps[0].message);
+    }
+
+    #[test]
+    fn cuda_graphs_need_a_cuda_sampler_that_draws_no_noise_of_its_own() {
+        let sampler = |keys: &str| {
+            format!(
+                "{GOOD}\n[[service]]\nname = \"sampler\"\nkind = \"sampler\"\ninputs = [\"test/a\", \"test/b\"]\noutputs = [\"video/predicted\"]\n{keys}\n"
+            )
+        };
+        let ok = parse("p.toml", &sampler("device = \"cuda\"\ncuda_graph = true")).unwrap();
+        assert!(ok.services[2].cuda_graph);
+        let cases = [
+            ("cuda_graph = true", "need a CUDA device"),
+            ("device = \"cuda:1\"\ncuda_graph = true\nsampler = \"ddpm\"", "deterministic sampler"),
+            ("device = \"cuda\"\ncuda_graph = true\nsampler = \"ddim\"\neta = 0.5", "deterministic sampler"),
+        ];
+        for (keys, want) in cases {
+            let ps = problems(&sampler(keys));
+            assert_eq!(ps[0].path, "service[2].cuda_graph", "{keys}: {ps:?}");
+            assert!(ps[0].message.contains(want), "{keys}: {}", ps[0].message);
+        }
+        let ps = problems(&GOOD.replace("restart = \"never\"", "restart = \"never\"\ncuda_graph = true"));
+        assert!(ps[0].message.contains("only a sampler"), "{}", ps[0].message);
     }
 
     #[test]

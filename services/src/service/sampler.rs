@@ -1,7 +1,9 @@
 //! `sampler`: the video UNet and the chosen sampler. Joins each clip's `condition` with its
 //! `video/context`, samples the predicted frames and publishes them as `video/predicted` (u8).
 //! The noise of clip `c` is seeded by `[run].seed` and `c`, so a replay of the same inputs
-//! reproduces the same frames bit for bit.
+//! reproduces the same frames bit for bit. With `cuda_graph = true` each clip is one launch
+//! of a CUDA graph captured at start-up (`crate::cuda_graph`), its inputs the context frames,
+//! the condition and the clip's noise; the inputs that arrive meanwhile are read after it.
 
 use std::time::Duration;
 
@@ -55,7 +57,15 @@ struct Model<B: Backend> {
     sampler: SamplerConfig,
     seed: u64,
     device: B::Device,
+    /// The clip as a CUDA graph, when `cuda_graph` asks for one.
+    graph: Option<ClipGraph>,
 }
+
+#[cfg(feature = "cuda")]
+type ClipGraph = crate::cuda_graph::Graph<5>;
+/// No CUDA graph without CUDA.
+#[cfg(not(feature = "cuda"))]
+enum ClipGraph {}
 
 /// The clips received and not yet sampled. The sampler reads its inputs after every denoising
 /// step, so what arrives while it samples waits here rather than in a full shared-memory
@@ -95,7 +105,7 @@ impl OnBackend for Job<'_> {
             .with_kernels(crate::backend::fast_settings(self.spec));
         let unet = checkpoint::load_module(cfg.unet.init::<B>(&device), &dir.join(Part::Unet.file_name()))
             .map_err(fail)?;
-        let model = Model {
+        let mut model = Model {
             schedule: Schedule::cosine(cfg.diffusion.timesteps),
             sampler: SamplerConfig {
                 kind: ctx.config.sampler,
@@ -106,12 +116,20 @@ impl OnBackend for Job<'_> {
             cfg,
             unet,
             device,
+            graph: None,
         };
         let (h, sz, k, d) =
             (model.cfg.history, model.cfg.image_size, model.cfg.condition_tokens(), model.cfg.feature_dim);
-        // Warm up with one denoising step on zeros, before subscribing (see `Context::ports`).
-        let warm = SamplerConfig { steps: 1, ..model.sampler };
-        let _ = model.predict(&vec![0u8; h * 3 * sz * sz], &vec![0.0; k * d], 0, warm, || {});
+        // Warm up on zeros, before subscribing (see `Context::ports`): with one denoising step,
+        // or with the whole clip that a CUDA graph captures next.
+        let warm = match ctx.config.cuda_graph {
+            true => model.sampler,
+            false => SamplerConfig { steps: 1, ..model.sampler },
+        };
+        model.predict(&vec![0u8; h * 3 * sz * sz], &vec![0.0; k * d], 0, warm, || {})?;
+        if ctx.config.cuda_graph {
+            model.graph = Some(capture_clip(&model)?);
+        }
         let (inputs, mut outputs) = ctx.ports()?;
         let condition_input = inputs
             .index_of_kind(TopicKind::Condition)
@@ -133,29 +151,84 @@ impl OnBackend for Job<'_> {
 }
 
 impl<B: Backend> Model<B> {
+    /// The predicted frames of one clip, as its graph when there is one.
     fn predict(
-        &self,
+        &mut self,
         context: &[u8],
         tokens: &[f32],
         clip: u64,
         sampler: SamplerConfig,
-        between_steps: impl FnMut(),
-    ) -> Vec<u8> {
+        mut between_steps: impl FnMut(),
+    ) -> Result<Vec<u8>, ServiceError> {
         let c = &self.cfg;
         let (h, s) = (c.history, c.image_size);
-        let context = Tensor::<B, 5>::from_data(
-            TensorData::new(pixels_to_unit(context), [1, h, 3, s, s]),
-            &self.device,
-        );
-        let tokens = Tensor::<B, 3>::from_data(
-            TensorData::new(tokens.to_vec(), [1, c.condition_tokens(), c.feature_dim]),
-            &self.device,
-        );
+        let context = TensorData::new(pixels_to_unit(context), [1, h, 3, s, s]);
+        let tokens = TensorData::new(tokens.to_vec(), [1, c.condition_tokens(), c.feature_dim]);
         let mut noise = Noise::new(clip_seed(self.seed, clip));
-        let out =
-            sample_clip(&self.unet, c, context, tokens, &self.schedule, sampler, &mut noise, between_steps);
-        unit_to_pixels(&out.into_data().convert::<f32>().to_vec::<f32>().expect("f32 data"))
+        let x_t = noise.normal_data([1, c.horizon, 3, s, s]);
+        let out = match &mut self.graph {
+            Some(graph) => {
+                let out = run_graph(graph, &[context, tokens, x_t])?;
+                between_steps();
+                out
+            }
+            None => sample_clip(
+                &self.unet,
+                c,
+                Tensor::<B, 5>::from_data(context, &self.device),
+                Tensor::<B, 3>::from_data(tokens, &self.device),
+                Tensor::<B, 5>::from_data(x_t, &self.device),
+                &self.schedule,
+                sampler,
+                &mut noise,
+                between_steps,
+            )
+            .into_data(),
+        };
+        Ok(unit_to_pixels(&out.convert::<f32>().to_vec::<f32>().expect("f32 data")))
     }
+}
+
+/// Captures [`Model::predict`]'s sampling as a CUDA graph, on zeros (it has just run it).
+#[cfg(feature = "cuda")]
+fn capture_clip<B: Backend>(model: &Model<B>) -> Result<ClipGraph, ServiceError> {
+    use std::any::Any;
+
+    use crate::backend::Gpu;
+    // `cuda_graph` is valid on CUDA devices only (`pipeline.toml`'s checks), where `B` is `Gpu`.
+    let (Some(unet), Some(device)) = (
+        (&model.unet as &dyn Any).downcast_ref::<UNet3d<Gpu>>(),
+        (&model.device as &dyn Any).downcast_ref::<burn::backend::cuda::CudaDevice>(),
+    ) else {
+        return Err(ServiceError::Failed("`cuda_graph` needs a CUDA device".into()));
+    };
+    let c = &model.cfg;
+    let (h, s) = (c.history, c.image_size);
+    let graph = crate::cuda_graph::capture(device, |rec| {
+        let context = rec.input::<5>(TensorData::zeros::<f32, _>([1, h, 3, s, s]));
+        let tokens = rec.input::<3>(TensorData::zeros::<f32, _>([1, c.condition_tokens(), c.feature_dim]));
+        let x_t = rec.input::<5>(TensorData::zeros::<f32, _>([1, c.horizon, 3, s, s]));
+        // A deterministic sampler (checked with `cuda_graph`) draws no noise of its own.
+        sample_clip(unet, c, context, tokens, x_t, &model.schedule, model.sampler, &mut Noise::new(0), || {})
+    })
+    .map_err(|e| ServiceError::Failed(e.to_string()))?;
+    tracing::info!(nodes = graph.nodes(), steps = model.sampler.steps, "clips are sampled as a CUDA graph");
+    Ok(graph)
+}
+
+#[cfg(not(feature = "cuda"))]
+fn capture_clip<B: Backend>(_: &Model<B>) -> Result<ClipGraph, ServiceError> {
+    Err(ServiceError::Failed("`cuda_graph` needs a build with `--features cuda`".into()))
+}
+
+#[cfg(feature = "cuda")]
+fn run_graph(graph: &mut ClipGraph, inputs: &[TensorData]) -> Result<TensorData, ServiceError> {
+    graph.run(inputs).map_err(|e| ServiceError::Failed(e.to_string()))
+}
+
+#[cfg(not(feature = "cuda"))]
+fn run_graph(graph: &mut ClipGraph, _: &[TensorData]) -> Result<TensorData, ServiceError> {
+    match *graph {}
 }
 
 impl Queue {
@@ -264,7 +337,7 @@ impl<B: Backend> Sampler<B> {
                 let received = if read { queue.receive(inputs, MAX_READY) } else { Ok(()) };
                 failed = received.and_then(|()| stats.publish_stats_when_due(inputs).map(drop)).err();
             }
-        });
+        })?;
         let c = &self.model.cfg;
         let mut h = TensorHeader::new(clip, DType::U8, &[c.horizon, 3, c.image_size, c.image_size]);
         h.inherit_stamps(&xh);
