@@ -1,7 +1,7 @@
 //! CUDA graphs of burn work: a computation captured once and replayed with one launch.
 //!
-//! A batch-1 denoising step is paced by the host, which issues some thousands of operations
-//! through burn-fusion and CubeCL (docs/BENCHMARKS.md). Captured into a graph (the patched
+//! A batch-1 denoising step is paced by the host, which issues each of its operations through
+//! burn-fusion's and CubeCL's threads (docs/BENCHMARKS.md). Captured into a graph (the patched
 //! cubecl-cuda's `begin_capture` / `end_capture`), a whole clip is one launch and the host only
 //! writes the inputs and reads the output. What the capture recorded is what every launch does:
 //! - the inputs are the tensors made with [`Recorder::input`], whose host buffers each
@@ -70,8 +70,8 @@ pub struct Graph<const D: usize> {
     thread: ThreadId,
 }
 
-/// Runs `f` once, capturing its device work into a graph. Its result is computed (the capture
-/// runs it too), and the graph recomputes it at each [`Graph::run`].
+/// Runs `f` once, capturing its device work into a graph, which computes its result at each
+/// [`Graph::run`]. A capture records the work without running it.
 pub fn capture<const D: usize>(
     device: &CudaDevice,
     f: impl FnOnce(&mut Recorder) -> Tensor<Gpu, D>,
