@@ -80,7 +80,7 @@ for what in "$@"; do
     ops) step burn-ops 300 $B bench ops --device cuda --json --repeats 10
       step torch-ops 90 python3 bench/ops_torch.py --repeats 10 ;;
     tests) step model-tests 300 $G/model-tests --test-threads 1 on_cuda
-      [[ -x $G/services-tests ]] && step services-tests 120 $G/services-tests --test-threads 1 on_cuda ;;
+      [[ -x $G/services-tests ]] && step services-tests 90 $G/services-tests --test-threads 1 --nocapture on_cuda ;;
     tiny) step burn-tiny 90 $B bench model --preset tiny --device cuda --json --repeats 5 ;;
     paper) step burn-paper-gemm-bf16 240 $B bench model --preset paper --device cuda --json --conv gemm --compute bf16 --batch 1,16 --train-batch 0 --repeats 5 ;;
     train) # the paper's batch of 18, two clips at a time: at about 15 GB of autodiff state a clip,

@@ -76,6 +76,9 @@ pub fn capture<const D: usize>(
     device: &CudaDevice,
     f: impl FnOnce(&mut Recorder) -> Tensor<Gpu, D>,
 ) -> Result<Graph<D>, GraphError> {
+    tracing::warn!(
+        "CUDA graphs are unproven: their one run on a GPU (an H200, 2026-12-25) hung in the unit test (docs/GPU.md, \"CUDA graphs\")"
+    );
     // The work queued so far runs outside the graph.
     Gpu::sync(device).map_err(|e| GraphError::Capture(format!("before the capture: {e:?}")))?;
     let client = CudaRuntime::client(device);
@@ -83,7 +86,7 @@ pub fn capture<const D: usize>(
     client.submit_on_server(move |server, stream| {
         let _ = tx.send(server.begin_capture(stream));
     });
-    rx.recv().map_err(|e| GraphError::Capture(e.to_string()))?.map_err(GraphError::Capture)?;
+    answer(&rx, "begin the capture")?;
 
     let mut recorder = Recorder { device: device.clone(), shapes: Vec::new() };
     let output = f(&mut recorder);
@@ -99,7 +102,7 @@ pub fn capture<const D: usize>(
             })
         })
     });
-    let graph = rx.recv().map_err(|e| GraphError::Capture(e.to_string()))?.map_err(GraphError::Capture)?;
+    let graph = answer(&rx, "end the capture")?;
     let sizes = graph.input_sizes();
     let expected: Vec<usize> = recorder.shapes.iter().map(|s| s.iter().product::<usize>() * 4).collect();
     if sizes != expected {
@@ -115,6 +118,18 @@ pub fn capture<const D: usize>(
         device: device.clone(),
         thread: std::thread::current().id(),
     })
+}
+
+/// How long CubeCL's server thread may take to begin or end a capture.
+const SERVER_ANSWER: std::time::Duration = std::time::Duration::from_secs(60);
+
+/// The server thread's answer to `what`: on 2026-12-25 the CUDA test hung on an H200 at a
+/// place not known, so a silent server thread is an error that says which step it was.
+fn answer<T>(rx: &mpsc::Receiver<Result<T, String>>, what: &str) -> Result<T, GraphError> {
+    match rx.recv_timeout(SERVER_ANSWER) {
+        Ok(result) => result.map_err(GraphError::Capture),
+        Err(e) => Err(GraphError::Capture(format!("CubeCL's server thread did not {what} ({e})"))),
+    }
 }
 
 impl<const D: usize> Graph<D> {
@@ -176,13 +191,17 @@ mod tests {
         };
         // First uses (kernels compiled, cuBLAS's handle made) come before the capture.
         let _ = work(Tensor::from_data(data(0), &device)).into_data();
+        // Progress on stderr (`--nocapture`): the first run on a GPU hung without saying where.
+        eprintln!("capturing");
         let mut graph = capture(&device, |rec| work(rec.input::<2>(data(1)))).expect("captured");
+        eprintln!("captured {} nodes", graph.nodes());
         assert!(graph.nodes() > 3, "{} nodes", graph.nodes());
         let later = Tensor::<Gpu, 2>::random([256, 256], Distribution::Normal(0.0, 1.0), &device);
         let before = later.to_data();
         let mut outputs = Vec::new();
         for seed in [2, 1, 2] {
             let got = graph.run(&[data(seed)]).expect("replayed");
+            eprintln!("replayed on input {seed}");
             let want = work(Tensor::from_data(data(seed), &device)).into_data();
             got.assert_approx_eq::<f32>(&want, Tolerance::absolute(1e-4));
             outputs.push(got);
