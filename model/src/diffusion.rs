@@ -208,8 +208,7 @@ pub fn sample<B: Backend>(
     mut model: impl FnMut(Tensor<B, 5>, i64) -> Tensor<B, 5>,
 ) -> Tensor<B, 5> {
     let ts = schedule.respaced(cfg.steps.clamp(1, schedule.len()));
-    let (shape, device) = (x_t.dims(), x_t.device());
-    let device = &device;
+    let (shape, device) = (x_t.dims(), &x_t.device());
     let mut x = x_t;
     let mut previous_x0: Option<(Tensor<B, 5>, f64)> = None;
     for (i, &t) in ts.iter().enumerate() {

@@ -156,8 +156,15 @@ impl<const D: usize> Graph<D> {
                 });
             }
             // The last run read its output, so no launch reads these buffers now.
-            let values = data.clone().convert::<f32>();
-            self.graph.input_mut(index).copy_from_slice(values.as_bytes());
+            let converted;
+            let bytes = match data.dtype {
+                DType::F32 => data.as_bytes(),
+                _ => {
+                    converted = data.clone().convert::<f32>();
+                    converted.as_bytes()
+                }
+            };
+            self.graph.input_mut(index).copy_from_slice(bytes);
         }
         let exec = self.graph.exec();
         CudaRuntime::client(&self.device)

@@ -128,16 +128,22 @@ impl OnAutodiff for ModelBench {
                 "clip"
             );
             if self.cuda_graph {
-                let timing =
-                    graph_clip(&sim, &cfg, &batch, &schedule, sampler, &device, self.repeats.min(5))?;
-                rows.push(row(
-                    &format!("clip@{steps}, CUDA graph"),
-                    1,
-                    timing,
-                    Some(cfg.unet.flops(1) * steps as u64),
-                    self.kernels,
-                ));
-                tracing::info!(steps, ms = timing.ms, host_ms = timing.host_ms, "clip as a CUDA graph");
+                // `run_model` takes `--cuda-graph` for CUDA devices only, which need this feature.
+                #[cfg(not(feature = "cuda"))]
+                anyhow::bail!("CUDA graphs need a build with `--features cuda`");
+                #[cfg(feature = "cuda")]
+                {
+                    let timing =
+                        graph_clip(&sim, &cfg, &batch, &schedule, sampler, &device, self.repeats.min(5))?;
+                    rows.push(row(
+                        &format!("clip@{steps}, CUDA graph"),
+                        1,
+                        timing,
+                        Some(cfg.unet.flops(1) * steps as u64),
+                        self.kernels,
+                    ));
+                    tracing::info!(steps, ms = timing.ms, host_ms = timing.host_ms, "clip as a CUDA graph");
+                }
             }
         }
         drop(sim);
@@ -213,9 +219,9 @@ fn graph_clip<B: Backend>(
     let eager = |b: &Batch<Gpu>| sim.predict(b, schedule, sampler, &mut Noise::new(3)).into_data();
     let present = batch.present.clone();
     // Read before the capture, which may not wait for the device.
-    let captured = inputs(batch);
+    let data = inputs(batch);
     let mut graph = cuda_graph::capture(device, |rec| {
-        let mut data = captured.into_iter();
+        let mut data = data.clone().into_iter();
         let frames = rec.input::<5>(data.next().expect("frames"));
         let signals = data.map(|s| rec.input::<3>(s)).collect();
         sim.predict(
@@ -226,8 +232,10 @@ fn graph_clip<B: Backend>(
         )
     })?;
     let other = Batch::<Gpu> { present: present.clone(), ..Batch::random(cfg, 1, device) };
-    for (name, b) in [("the captured batch", batch), ("a second batch", &other)] {
-        let (want, got) = (eager(b), graph.run(&inputs(b))?);
+    for (name, b, b_data) in
+        [("the captured batch", batch, data.clone()), ("a second batch", &other, inputs(&other))]
+    {
+        let (want, got) = (eager(b), graph.run(&b_data)?);
         let diff = max_abs_diff(&want, &got);
         tracing::info!(nodes = graph.nodes(), diff, "graph replay on {name} against the clip op by op");
         anyhow::ensure!(
@@ -235,23 +243,9 @@ fn graph_clip<B: Backend>(
             "the CUDA graph's clip on {name} differs from the clip op by op by {diff}"
         );
     }
-    let data = inputs(batch);
     super::time_profiled::<Gpu, _>(device, repeats, None, || {
         graph.run(&data).expect("a checked graph replays")
     })
-}
-
-#[cfg(not(feature = "cuda"))]
-fn graph_clip<B: Backend>(
-    _: &Simulator<B>,
-    _: &SimulatorConfig,
-    _: &Batch<B>,
-    _: &Schedule,
-    _: SamplerConfig,
-    _: &B::Device,
-    _: usize,
-) -> Result<Timing> {
-    anyhow::bail!("CUDA graphs need a build with `--features cuda`")
 }
 
 #[cfg(feature = "cuda")]
